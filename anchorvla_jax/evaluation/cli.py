@@ -93,17 +93,19 @@ def camera_size(args, policy, config) -> int:
     return 224
 
 
-def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None) -> dict:
+def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=None) -> dict:
     """Everything `eval.py` does; returns the results dict that was written to `--output`. `env` (tests):
-    an already compiled `BridgeEnv` to use instead of building one from `--image_size` / `--max_steps`."""
+    an already compiled `BridgeEnv` to use instead of building one from `--image_size` / `--max_steps`.
+    `policy` (benchmarks, tests): an already built `PolicyRuntime` to use instead of `--checkpoint`."""
     if args.compare:
         return run_compare(args, out)
     from anchorvla_jax.evaluation import metrics, rollout, videos
 
     config = load_config_file(args.config) if args.config else None
-    policy = None
     warnings = []
-    if args.policy == "model":
+    if policy is not None:
+        config = config if config is not None else policy.experiment_config
+    elif args.policy == "model":
         policy = build_policy(args)
         config = config if config is not None else policy.experiment_config
         if args.config:
@@ -126,7 +128,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None) -> dict:
     summary = metrics.summarize(result["episodes"])
     summary["latency"] = policy.latency_summary()
     summary["wall_s"] = result["wall_s"]
-    label = args.label or (args.policy if args.policy != "model" else pathlib.Path(args.checkpoint).name)
+    label = args.label or (args.policy if args.policy != "model" or not args.checkpoint else pathlib.Path(args.checkpoint).name)
     settings = {
         "policy": policy.describe(), "label": label, "tasks": [tasks_lib.TASK_NAMES[t] for t in task_ids],
         "episodes": args.episodes, "seeds": seeds, "max_steps": max_steps or "per-task", "image_size": size,

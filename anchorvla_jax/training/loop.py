@@ -21,7 +21,11 @@ from tqdm.auto import tqdm
 from anchorvla_jax.training import checkpoint as ckpt_lib
 from anchorvla_jax.training import sharding as shard_lib
 from anchorvla_jax.training.metrics import MetricsWriter, peak_flops_per_device
-from anchorvla_jax.training.train_step import TrainState, init_train_state, make_train_step
+from anchorvla_jax.training.train_step import (
+    TrainState,
+    init_train_state,
+    make_train_step,
+)
 
 log = logging.getLogger(__name__)
 
@@ -94,16 +98,15 @@ def maybe_initialize_distributed() -> None:
         jax.distributed.initialize()
 
 
-def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
-    """Trains to `cfg.total_steps`, resuming from the latest checkpoint in `cfg.workdir` if any.
-
-    Returns a summary: first and last loss, steps run, skipped steps, stop reason, last checkpoint.
-    """
+def train_state_shardings(setup: TrainSetup) -> TrainState:
+    """The sharding of every leaf of the train state: parameters by their logical axes (FSDP rules),
+    optimizer moments like their parameters, scalars replicated."""
     mesh = setup.mesh
     param_shardings = shard_lib.param_shardings(setup.boxed_abstract_params, mesh)
     repl = shard_lib.replicated(mesh)
     abstract_params = nn.meta.unbox(setup.boxed_abstract_params)
     abstract_opt = jax.eval_shape(setup.tx.init, abstract_params)
+
     # multi_transform's inner states hold MaskedNode (an empty subtree) at the other group's
     # parameters: keep them as they are, and give every parameter-shaped leaf its parameter's sharding.
     def is_masked(x):
@@ -113,12 +116,39 @@ def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
         setup.tx, lambda leaf, s: leaf if is_masked(leaf) else s, abstract_opt, param_shardings,
         transform_non_params=lambda _: repl, is_leaf=is_masked,
     )
-    state_shardings = TrainState(step=repl, params=param_shardings, opt_state=opt_shardings, rng=repl, skipped_steps=repl)
+    return TrainState(step=repl, params=param_shardings, opt_state=opt_shardings, rng=repl, skipped_steps=repl)
+
+
+def fresh_state_fn(setup: TrainSetup) -> Callable[[jax.Array], TrainState]:
+    """rng -> a freshly initialised train state (to be jitted with the state's shardings)."""
 
     def fresh_state(rng):
         init_rng, state_rng = jax.random.split(rng)
         return init_train_state(setup.init_params(init_rng), setup.tx, state_rng)
 
+    return fresh_state
+
+
+def jit_train_step(setup: TrainSetup, grad_accum_steps: int, state_shardings: TrainState) -> Callable:
+    """The jitted `(state, device batch) -> (state, metrics)` with the state donated: what the loop runs
+    and what benchmarks/train_step_gpu.py times."""
+    return jax.jit(
+        make_train_step(setup.loss_fn, setup.tx, setup.labels, grad_accum_steps),
+        in_shardings=(state_shardings, None),
+        out_shardings=(state_shardings, shard_lib.replicated(setup.mesh)),
+        donate_argnums=0,
+    )
+
+
+def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
+    """Trains to `cfg.total_steps`, resuming from the latest checkpoint in `cfg.workdir` if any.
+
+    Returns a summary: first and last loss, steps run, skipped steps, stop reason, last checkpoint.
+    """
+    mesh = setup.mesh
+    state_shardings = train_state_shardings(setup)
+    param_shardings, opt_shardings = state_shardings.params, state_shardings.opt_state
+    fresh_state = fresh_state_fn(setup)
     checkpointer = ckpt_lib.Checkpointer(os.path.join(cfg.workdir, "checkpoints"), cfg.keep_checkpoints, cfg.async_checkpoints)
     abstract_state = jax.eval_shape(fresh_state, jax.random.PRNGKey(cfg.seed))
     abstract_state = jax.tree_util.tree_map(
@@ -137,12 +167,7 @@ def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
             params = jax.tree_util.tree_map(lambda x, s: jax.device_put(x, s), params, param_shardings)
             state = state.replace(params=params, opt_state=jax.jit(setup.tx.init, out_shardings=opt_shardings)(params))
 
-    step_fn = jax.jit(
-        make_train_step(setup.loss_fn, setup.tx, setup.labels, cfg.grad_accum_steps),
-        in_shardings=(state_shardings, None),
-        out_shardings=(state_shardings, repl),
-        donate_argnums=0,
-    )
+    step_fn = jit_train_step(setup, cfg.grad_accum_steps, state_shardings)
     writer = MetricsWriter(cfg.workdir, cfg.tensorboard)
     start_step = int(state.step)
     peak = peak_flops_per_device()

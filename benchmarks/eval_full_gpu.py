@@ -1,0 +1,107 @@
+"""Wall time of the full closed-loop evaluation with a full-size AnchorVLA4D: 4 tasks x 24 canonical
+episodes, 120 steps, one policy call per step (the paper's protocol), 224x224 camera, all 96 episodes in
+one batch on one accelerator.
+
+    PYTHONPATH=. python benchmarks/eval_full_gpu.py [--out f.json] [--repeat]
+    PYTHONPATH=. python benchmarks/eval_full_gpu.py --tiny --episodes 1 --max-steps 4 --image-size 56   # CPU smoke test
+
+It goes through `eval.py`'s own `run_evaluation` (same env, rollout loop, metrics, table and JSON) with a
+`PolicyRuntime` built from random weights (`configs/bridge_anchor4d.py`, bf16 compute, fp32 weights as a
+training checkpoint restores them) instead of one restored from disk; the restore itself is not timed.
+The first run includes compilation (env reset and step, the policy's jitted call); `--repeat` runs the
+same evaluation again, compiled, and reports both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import time
+
+import flax.linen as nn
+import jax
+import numpy as np
+
+from anchorvla_jax.evaluation import cli
+from anchorvla_jax.evaluation import runtime as rt
+from anchorvla_jax.models import policy as P
+from anchorvla_jax.training import config as config_lib
+
+CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
+
+
+def identity_statistics() -> dict:
+    """Bounds that map the normalised [-1, 1] actions to small end-effector deltas (BridgeData V2's
+    q01 / q99 are about +-0.03 m and +-0.1 rad); the gripper spans 0..1."""
+    act = {"q01": [-0.03] * 3 + [-0.1] * 3 + [0.0], "q99": [0.03] * 3 + [0.1] * 3 + [1.0]}
+    state = {"q01": [-0.5] * 6 + [0.0], "q99": [0.5] * 6 + [1.0]}
+    return {"action": act, "state": state}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=24)
+    parser.add_argument("--max-steps", type=int, default=120)
+    parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--repeat", action="store_true", help="run the compiled evaluation a second time")
+    parser.add_argument("--tiny", action="store_true", help="tiny model sizes, to smoke-test on a CPU")
+    parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
+    args = parser.parse_args(argv)
+    c = config_lib.from_file(CONFIG)
+    if args.tiny:
+        m = c.model
+        m.vlm.preset = "tiny"
+        m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
+        m.head.update(size="Ti", depth=2, width=32, num_heads=2)
+        m.fusion.update(hidden_dim=64, combine_out_dim=64)
+        m.image_size, m.prompt_length = 56, 160
+    policy_config = config_lib.policy_config(c.model)
+    model = P.AnchorVLA4D(policy_config)
+    t0 = time.perf_counter()
+    params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    jax.block_until_ready(params)
+    init_s = time.perf_counter() - t0
+    runtime = rt.PolicyRuntime(policy_config, params, identity_statistics(), rt.RuntimeOptions(), experiment_config=c,
+                               checkpoint="random-init (configs/bridge_anchor4d.py)")
+    out_json = args.out or "/tmp/eval_full_gpu.json"
+    eval_args = cli.parse_args([
+        "--episodes", str(args.episodes), "--seeds", "0", "--max_steps", str(args.max_steps),
+        "--image_size", str(args.image_size), "--output", out_json.replace(".json", "_episodes.json"),
+        "--label", "anchor4d-random", "--no_progress",
+    ])
+    summary = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,
+               "params": P.layers.count_params(params), "init_s": init_s, "episodes": 4 * args.episodes,
+               "max_steps": args.max_steps, "image_size": args.image_size, "runs": []}
+    env = None
+    for attempt in range(2 if args.repeat else 1):
+        runtime.latencies.clear()
+        text = io.StringIO()
+        t0 = time.perf_counter()
+        if env is None:
+            from anchorvla_jax.evaluation import rollout
+
+            env = rollout.make_env(args.image_size, args.max_steps)
+        results = cli.run_evaluation(eval_args, out=text, env=env, policy=runtime)
+        wall = time.perf_counter() - t0
+        lat = results["summary"]["latency"]
+        run = {"compiled_before": attempt > 0, "wall_s": wall, "rollout_wall_s": results["summary"]["wall_s"],
+               "policy_calls": lat["calls"], "policy_first_call_s": lat["first_call_s"],
+               "policy_median_s": lat["median_s"], "policy_total_s": float(np.sum(runtime.latencies)),
+               "episodes": len(results["episodes"])}
+        summary["runs"].append(run)
+        print(text.getvalue(), flush=True)
+        print(f"run {attempt + 1} ({'compiled' if attempt else 'cold'}): {run['episodes']} episodes x {args.max_steps} "
+              f"steps in {wall:.1f} s (rollout {run['rollout_wall_s']:.1f} s; policy {run['policy_total_s']:.1f} s over "
+              f"{run['policy_calls']} calls, median {run['policy_median_s'] * 1e3:.0f} ms, first "
+              f"{run['policy_first_call_s']:.1f} s)", flush=True)
+        with open(out_json, "w") as f:
+            json.dump(summary, f, indent=2)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# One device-machine call that runs several GPU benchmarks in turn, each under its own time limit, so
+# that one failing or overrunning stage still leaves the others' figures. Logs and JSON land in $OUT.
+#
+#   bash benchmarks/gpu_session.sh check:30 qwen:300 policy:250
+#   bash benchmarks/gpu_session.sh sim:200 eval:380
+#   bash benchmarks/gpu_session.sh train:560
+#
+# Needs the wheels that `bash ../shared/tools/device_wheels.sh` stages into .whl (carried with the call).
+set -u
+OUT=${OUT:-/tmp/gpu_session_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+if [ -d .whl ] && [ -z "${NO_WHEELS:-}" ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=$PWD/.site:$PWD:${PYTHONPATH:-}
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,temperature.gpu --format=csv | tee "$OUT/gpu.txt"
+
+for spec in "$@"; do
+  stage=${spec%%:*}
+  limit=${spec##*:}
+  case $stage in
+    check) cmd=(python3 -c "import jax, flax, optax, orbax.checkpoint, transformers, torch, mujoco, grain, ml_collections, tensorflow_datasets, array_record; from mujoco import mjx; import anchorvla_jax.evaluation.cli, anchorvla_jax.training.setup; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'transformers', transformers.__version__, 'torch', torch.__version__)") ;;
+    qwen) cmd=(env XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/qwen_3b_gpu.py --out "$OUT/qwen_3b.json") ;;
+    policy) cmd=(python3 benchmarks/policy_latency.py --variants anchor4d,anchor --out "$OUT/policy_latency.json") ;;
+    sim) cmd=(python3 -m anchorvla_jax.sim.bench --batch-sizes 1024 --image-size 224 --steps 10 --repeats 2 --modes physics,render) ;;
+    eval) cmd=(python3 benchmarks/eval_full_gpu.py --repeat --out "$OUT/eval_full.json") ;;
+    train)
+      # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit).
+      mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
+      if [ "${mib:-0}" -gt 100000 ]; then batches=192,160,128,64; else batches=16,8,4; fi
+      cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 150)) --out "$OUT/train_step.json") ;;
+    *) echo "unknown stage $stage"; continue ;;
+  esac
+  echo "=== $stage (limit ${limit}s) $(date -u +%H:%M:%S)"
+  start=$SECONDS
+  timeout -k 10 "$limit" "${cmd[@]}" > "$OUT/$stage.log" 2>&1
+  rc=$?
+  grep -v "^  \|^{\|^}\|Warning\|warn(" "$OUT/$stage.log" | tail -25
+  echo "=== $stage rc=$rc in $((SECONDS - start))s"
+done

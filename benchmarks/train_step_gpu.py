@@ -1,0 +1,203 @@
+"""Full-size training step on one accelerator: step time, samples/s and MFU at the largest batch that fits.
+
+    PYTHONPATH=. python benchmarks/train_step_gpu.py --batch-sizes 48,32,16 [--out f.json]
+    PYTHONPATH=. python benchmarks/train_step_gpu.py --tiny --batch-sizes 4,2      # smoke test on a CPU
+
+The step is the one `train.py` runs (`training.loop.jit_train_step`: loss, grads, AdamW with the frozen
+groups masked, NaN guard, the state donated), built by `training.setup.build` from
+`configs/bridge_anchor4d.py` with random weights (bf16 compute, fp32 master weights and Adam state, remat
+as configured). One synthetic batch in the BridgeData V2 layout sits on the device, so the figure is
+the device's, not the host loader's (docs/benchmarks.md has the loader's).
+
+Batch sizes are tried in the order given. Each is compiled ahead of time first; one whose compiled
+memory (temporaries + arguments + outputs not aliased to the donated state) exceeds what the device
+has free is skipped without running, and an out-of-memory error at run time moves on to the next.
+`--deadline-s` stops trying new sizes once that much wall time has gone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.95")
+
+import jax
+import numpy as np
+
+from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training import loop
+from anchorvla_jax.training import setup as setup_lib
+from anchorvla_jax.training.metrics import peak_flops_per_device
+
+CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
+GIB = 1024**3
+
+
+def make_config(batch_size: int, tiny: bool, store_dir: str):
+    c = config_lib.from_file(CONFIG)
+    for key in ("checkpoint_path",) + config_lib.COMPONENT_INIT_KEYS:
+        c.init[key] = ""  # random weights: the timing does not depend on their values
+    c.data.datasets = [dict(store_dir=store_dir, split="train", weight=1.0, name="synthetic")]
+    c.train.global_batch_size = batch_size
+    c.train.grad_accum_steps = 1
+    if tiny:
+        m = c.model
+        m.vlm.preset = "tiny"
+        m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
+        m.head.update(size="Ti", depth=2, width=32, num_heads=2)
+        m.fusion.update(hidden_dim=64, combine_out_dim=64)
+        m.image_size, m.prompt_length = 56, 160
+    return c
+
+
+def synthetic_batch(batch_size: int, image_size: int, horizon: int, seed: int = 0) -> dict:
+    """One host batch as the data pipeline yields it (anchor = the episode's first frame)."""
+    rng = np.random.default_rng(seed)
+    instructions = ["put the spoon on the towel", "put carrot on plate", "stack the green block on the yellow block",
+                    "put eggplant into yellow basket"]
+    return {
+        "instruction": np.array([instructions[i % 4] for i in range(batch_size)]),
+        "anchor_image": rng.integers(0, 256, (batch_size, image_size, image_size, 3), dtype=np.uint8),
+        "current_image": rng.integers(0, 256, (batch_size, image_size, image_size, 3), dtype=np.uint8),
+        "state": rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
+        "action_chunk": rng.uniform(-1, 1, (batch_size, horizon, 7)).astype(np.float32),
+        "action_chunk_mask": np.ones((batch_size, horizon), bool),
+    }
+
+
+def free_bytes(device) -> int | None:
+    stats = device.memory_stats() or {}
+    if "bytes_limit" not in stats:
+        return None
+    return int(stats["bytes_limit"] - stats.get("bytes_in_use", 0))
+
+
+def compiled_bytes(compiled) -> dict:
+    m = compiled.memory_analysis()
+    if m is None:
+        return {}
+    return {
+        "temp_gib": m.temp_size_in_bytes / GIB,
+        "argument_gib": m.argument_size_in_bytes / GIB,
+        "output_gib": m.output_size_in_bytes / GIB,
+        "alias_gib": m.alias_size_in_bytes / GIB,
+        "generated_code_gib": m.generated_code_size_in_bytes / GIB,
+    }
+
+
+def is_oom(error: Exception) -> bool:
+    text = str(error)
+    return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch-sizes", default="32,16,8")
+    parser.add_argument("--steps", type=int, default=10, help="timed steps per batch size (after 2 warm-up steps)")
+    parser.add_argument("--deadline-s", type=float, default=1e9)
+    parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
+    parser.add_argument("--compile-only", action="store_true",
+                        help="compile against abstract shapes and report the compiled memory (no state is allocated)")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    device = jax.devices()[0]
+    peak = peak_flops_per_device()
+    results = {"device": device.device_kind, "devices": jax.device_count(), "date": time.strftime("%Y-%m-%d"),
+               "jax": jax.__version__, "peak_flops_per_device": peak, "runs": []}
+    store_dir = tempfile.mkdtemp(prefix="train_bench_store_")  # named by the config; never read (batches given)
+    state = None
+    for batch_size in [int(b) for b in args.batch_sizes.split(",")]:
+        if time.perf_counter() - start > args.deadline_s:
+            print(f"deadline reached; batch {batch_size} not tried", flush=True)
+            break
+        c = make_config(batch_size, args.tiny, store_dir)
+        host = synthetic_batch(batch_size, c.model.image_size, c.model.action_horizon)
+        ts, cfg = setup_lib.build(c, batches=iter(()), stats={})
+        shardings = loop.train_state_shardings(ts)
+        if args.compile_only:
+            abstract = jax.tree_util.tree_map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+                                              jax.eval_shape(loop.fresh_state_fn(ts), jax.random.PRNGKey(0)), shardings)
+            t0 = time.perf_counter()
+            with ts.mesh:
+                compiled = loop.jit_train_step(ts, 1, shardings).lower(abstract, ts.to_device(host)).compile()
+            run = {"batch_size": batch_size, "compile_s": time.perf_counter() - t0, **compiled_bytes(compiled)}
+            print(f"batch {batch_size}: {json.dumps(run)}", flush=True)
+            results["runs"].append(run)
+            continue
+        if state is None:  # the state does not depend on the batch size: made once, donated through
+            t0 = time.perf_counter()
+            with ts.mesh:
+                state = jax.jit(loop.fresh_state_fn(ts), out_shardings=shardings)(jax.random.PRNGKey(0))
+            jax.block_until_ready(state)
+            results["init_s"] = time.perf_counter() - t0
+            results["state_gib"] = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) / GIB
+            results["flops_per_sample"] = ts.flops_per_sample
+            print(f"train state {results['state_gib']:.1f} GiB on {device.device_kind} "
+                  f"(init {results['init_s']:.0f}s); {ts.flops_per_sample / 1e12:.2f} TFLOP per sample", flush=True)
+        batch = ts.to_device(host)
+        step_fn = loop.jit_train_step(ts, 1, shardings)
+        run = {"batch_size": batch_size}
+        try:
+            t0 = time.perf_counter()
+            with ts.mesh:
+                compiled = step_fn.lower(state, batch).compile()
+            run["compile_s"] = time.perf_counter() - t0
+            run.update(compiled_bytes(compiled))
+            free = free_bytes(device)
+            need = (run.get("temp_gib", 0) + run.get("output_gib", 0) - run.get("alias_gib", 0)) * GIB
+            run["free_gib_before"] = None if free is None else free / GIB
+            print(f"batch {batch_size}: compiled in {run['compile_s']:.0f}s, temporaries {run.get('temp_gib', 0):.1f} GiB, "
+                  f"free {run['free_gib_before'] if free is not None else float('nan'):.1f} GiB", flush=True)
+            if free is not None and need > free:
+                run["skipped"] = "compiled memory exceeds free device memory"
+                results["runs"].append(run)
+                print(f"batch {batch_size}: skipped ({need / GIB:.1f} GiB needed)", flush=True)
+                continue
+            with ts.mesh:
+                for _ in range(2):
+                    state, metrics = compiled(state, batch)
+                jax.block_until_ready(state)
+                times = []
+                for _ in range(args.steps):
+                    t0 = time.perf_counter()
+                    state, metrics = compiled(state, batch)
+                    jax.block_until_ready(state)
+                    times.append(time.perf_counter() - t0)
+            step_s = float(np.median(times))
+            run.update(step_s=step_s, step_s_min=float(np.min(times)), samples_per_s=batch_size / step_s,
+                       loss=float(metrics["loss"]), finite=bool(metrics["finite"]))
+            run["samples_per_s_per_device"] = run["samples_per_s"] / jax.device_count()
+            if peak:
+                run["mfu"] = run["samples_per_s"] * ts.flops_per_sample / (peak * jax.device_count())
+            stats = device.memory_stats() or {}
+            if "peak_bytes_in_use" in stats:
+                run["peak_gib"] = stats["peak_bytes_in_use"] / GIB
+            print(f"batch {batch_size}: step {step_s * 1e3:.0f} ms, {run['samples_per_s']:.1f} samples/s, "
+                  f"MFU {run.get('mfu', float('nan')):.1%}, peak {run.get('peak_gib', float('nan')):.1f} GiB, "
+                  f"loss {run['loss']:.3f}", flush=True)
+        except Exception as e:  # noqa: BLE001 - an OOM at one size moves on to the next
+            if not is_oom(e):
+                raise
+            run["error"] = str(e).splitlines()[0][:300]
+            print(f"batch {batch_size}: out of memory ({run['error'][:120]})", flush=True)
+            if state is not None and any(x.is_deleted() for x in jax.tree_util.tree_leaves(state)):
+                state = None  # donated into the failed call: re-made for the next size
+        results["runs"].append(run)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(results, f, indent=2)
+    print(json.dumps(results, indent=2))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0 if args.compile_only or any("step_s" in r for r in results["runs"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
