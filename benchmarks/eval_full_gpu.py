@@ -52,12 +52,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     c = config_lib.from_file(CONFIG)
     if args.tiny:
-        m = c.model
-        m.vlm.preset = "tiny"
-        m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
-        m.head.update(size="Ti", depth=2, width=32, num_heads=2)
-        m.fusion.update(hidden_dim=64, combine_out_dim=64)
-        m.image_size, m.prompt_length = 56, 160
+        config_lib.use_tiny_sizes(c.model)
     policy_config = config_lib.policy_config(c.model)
     model = P.AnchorVLA4D(policy_config)
     t0 = time.perf_counter()

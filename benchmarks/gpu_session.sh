@@ -29,7 +29,7 @@ for spec in "$@"; do
     train)
       # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit).
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
-      if [ "${mib:-0}" -gt 100000 ]; then batches=192,160,128,64; else batches=16,8,4; fi
+      if [ "${mib:-0}" -gt 100000 ]; then batches=256,192,128; else batches=48,32,16; fi
       cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 150)) --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac

@@ -34,11 +34,7 @@ def main():
         c.model.variant = variant
         c.model.param_dtype = "bfloat16"
         if args.tiny:
-            c.model.vlm.preset = "tiny"
-            c.model.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
-            c.model.head.update(size="Ti", depth=2, width=32, num_heads=2)
-            c.model.fusion.update(hidden_dim=64, combine_out_dim=64)
-            c.model.image_size, c.model.prompt_length = 56, 160
+            config_lib.use_tiny_sizes(c.model)
         policy = config_lib.policy_config(c.model)
         model = P.AnchorVLA4D(policy)
         t0 = time.perf_counter()

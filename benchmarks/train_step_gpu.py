@@ -46,12 +46,7 @@ def make_config(batch_size: int, tiny: bool, store_dir: str):
     c.train.global_batch_size = batch_size
     c.train.grad_accum_steps = 1
     if tiny:
-        m = c.model
-        m.vlm.preset = "tiny"
-        m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
-        m.head.update(size="Ti", depth=2, width=32, num_heads=2)
-        m.fusion.update(hidden_dim=64, combine_out_dim=64)
-        m.image_size, m.prompt_length = 56, 160
+        config_lib.use_tiny_sizes(c.model)
     return c
 
 

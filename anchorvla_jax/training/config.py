@@ -108,6 +108,18 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def use_tiny_sizes(m: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Shrinks a model section in place to CPU smoke-test sizes (the tiny Qwen2.5-VL preset, a 4-block
+    32-wide spatial encoder, a 2-block 32-wide head, 56x56 images), keeping every switch as it is: the
+    `--tiny` mode of the benchmarks, which then run the same code path as at full size."""
+    m.vlm.preset = "tiny"
+    m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2))
+    m.head.update(size="Ti", depth=2, width=32, num_heads=2)
+    m.fusion.update(hidden_dim=64, combine_out_dim=64)
+    m.image_size, m.prompt_length = 56, 160  # the byte tokenizer spells the system prompt byte by byte
+    return m
+
+
 def _stack(d) -> StackOptions:
     return StackOptions(scan=bool(d.scan), remat=str(d.remat))
 

@@ -76,16 +76,25 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: A
 
         grad_norm = optax.global_norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
-        new_params = apply_updates(state.params, updates, labels)
 
-        def pick(new, old):
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
+        def update(operand):
+            params, opt_state, grads = operand
+            updates, new_opt_state = tx.update(grads, opt_state, params)
+            return apply_updates(params, updates, labels), new_opt_state
+
+        def keep(operand):
+            params, opt_state, _ = operand
+            return params, opt_state
+
+        # A conditional, not jnp.where(finite, new, old): a select keeps the old and the new parameters
+        # and moments alive together (one extra copy of the fp32 state, 17 GiB at full size), while each
+        # branch of a cond updates the donated buffers in place.
+        new_params, new_opt_state = jax.lax.cond(finite, update, keep, (state.params, state.opt_state, grads))
 
         new_state = TrainState(
             step=state.step + jnp.where(finite, 1, 0).astype(state.step.dtype),
-            params=pick(new_params, state.params),
-            opt_state=pick(new_opt_state, state.opt_state),
+            params=new_params,
+            opt_state=new_opt_state,
             rng=jax.random.key_data(rng),
             skipped_steps=state.skipped_steps + jnp.where(finite, 0, 1).astype(state.skipped_steps.dtype),
         )
