@@ -30,7 +30,7 @@ for spec in "$@"; do
       # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit).
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
       if [ "${mib:-0}" -gt 100000 ]; then batches=256,192,128; else batches=48,32,16; fi
-      cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 150)) --out "$OUT/train_step.json") ;;
+      cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 120)) --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
   echo "=== $stage (limit ${limit}s) $(date -u +%H:%M:%S)"

@@ -9,7 +9,7 @@ groups masked, NaN guard, the state donated), built by `training.setup.build` fr
 as configured). One synthetic batch in the BridgeData V2 layout sits on the device, so the figure is
 the device's, not the host loader's (docs/benchmarks.md has the loader's).
 
-Batch sizes are tried in the order given. Each is compiled ahead of time first; one whose compiled
+Batch sizes are tried in the order given, largest first; the first that runs ends the search (`--all-sizes` times all). Each is compiled ahead of time first; one whose compiled
 memory (temporaries + arguments + outputs not aliased to the donated state) exceeds what the device
 has free is skipped without running, and an out-of-memory error at run time moves on to the next.
 `--deadline-s` stops trying new sizes once that much wall time has gone.
@@ -98,6 +98,7 @@ def main(argv=None):
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
     parser.add_argument("--compile-only", action="store_true",
                         help="compile against abstract shapes and report the compiled memory (no state is allocated)")
+    parser.add_argument("--all-sizes", action="store_true", help="time every size, not only the largest that runs")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     start = time.perf_counter()
@@ -187,6 +188,8 @@ def main(argv=None):
         if args.out:
             with open(args.out, "w") as f:
                 json.dump(results, f, indent=2)
+        if "step_s" in run and not args.all_sizes:
+            break  # sizes go largest first: the first that runs is the largest that fits
     print(json.dumps(results, indent=2))
     if args.out:
         with open(args.out, "w") as f:
