@@ -199,6 +199,20 @@ def stack_scanned_layers(flat: dict[str, Any], prefix: str, num_layers: int) -> 
     return out
 
 
+def unstack_scanned_layers(flat: dict[str, Any], prefix: str, num_layers: int) -> dict[str, Any]:
+    """The inverse of `stack_scanned_layers`: 'prefix/layers/rest' -> 'prefix/layers_{i}/rest'."""
+    head = f"{prefix}/layers/"
+    out = {}
+    for path, value in flat.items():
+        if path.startswith(head):
+            rest = path[len(head):]
+            for i in range(num_layers):
+                out[f"{prefix}/layers_{i}/{rest}"] = value[i]
+        else:
+            out[path] = value
+    return out
+
+
 def expected_shapes(abstract_params: Any) -> dict[str, tuple[int, ...]]:
     """{path: shape} of an abstract (eval_shape) or concrete parameter tree."""
     return {k: tuple(v.shape) for k, v in flatten_names(abstract_params).items()}

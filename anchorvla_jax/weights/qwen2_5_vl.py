@@ -18,14 +18,13 @@ import os
 import pathlib
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from anchorvla_jax.models import layers
 from anchorvla_jax.models.qwen2_5_vl import Config, Qwen2_5_VLModel
 from anchorvla_jax.models.qwen2_5_vl.model import abstract_params
-from anchorvla_jax.weights.common import ConversionError
+from anchorvla_jax.weights.common import ConversionError, stack_scanned_layers, unstack_scanned_layers
 
 # The released checkpoint stores `visual.*` and `model.*`; transformers 5 modules call them
 # `model.visual.*` and `model.language_model.*`. Both spellings are accepted on load.
@@ -184,40 +183,32 @@ def hf_to_flax(tensors: dict[str, np.ndarray], config: Config, where: str = "(in
     if missing or unexpected or misshaped:
         raise CheckpointMismatchError(where, missing, unexpected, misshaped)
     dtype = layers.as_dtype(param_dtype or config.param_dtype)
-    flat = {k: jnp.asarray(v, dtype=dtype) for k, v in flat.items()}
-    params = layers.unflatten_names(flat)
-    return stack_for_config(params, config)
+    # Stacked on the host, then moved: the per-layer copies never reach the device.
+    flat = stack_for_config({k: np.asarray(v).astype(dtype, copy=False) for k, v in flat.items()}, config)
+    return layers.unflatten_names({k: jnp.asarray(v) for k, v in flat.items()})
 
 
-def stack_for_config(params: dict, config: Config) -> dict:
-    """Turns `layers_<i>` subtrees into one stacked `layers` subtree where the config scans."""
-
-    def stack(tree: dict, n: int) -> dict:
-        per_layer = [tree[f"layers_{i}"] for i in range(n)]
-        return {"layers": jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *per_layer)}
-
-    params = dict(params)
+def _scanned_stacks(config: Config) -> list[tuple[str, int]]:
+    """(flat path prefix, number of layers) of every layer stack that `config` scans."""
+    stacks = []
     if config.vision_stack.scan:
-        params["visual"] = {**params["visual"], "blocks": stack(params["visual"]["blocks"], config.vision.depth)}
+        stacks.append(("visual/blocks", config.vision.depth))
     if config.text_stack.scan:
-        lm = dict(params["language_model"])
-        lm["layers"] = stack(lm["layers"], config.text.num_hidden_layers)
-        params["language_model"] = lm
-    return params
+        stacks.append(("language_model/layers", config.text.num_hidden_layers))
+    return stacks
 
 
-def unstack_for_config(params: dict, config: Config) -> dict:
-    def unstack(tree: dict, n: int) -> dict:
-        return {f"layers_{i}": jax.tree_util.tree_map(lambda x: x[i], tree["layers"]) for i in range(n)}
+def stack_for_config(flat: dict, config: Config) -> dict:
+    """Flat 'visual/blocks/layers_<i>/...' entries -> one stacked 'visual/blocks/layers/...' where the config scans."""
+    for prefix, n in _scanned_stacks(config):
+        flat = stack_scanned_layers(flat, prefix, n)
+    return flat
 
-    params = dict(params)
-    if config.vision_stack.scan:
-        params["visual"] = {**params["visual"], "blocks": unstack(params["visual"]["blocks"], config.vision.depth)}
-    if config.text_stack.scan:
-        lm = dict(params["language_model"])
-        lm["layers"] = unstack(lm["layers"], config.text.num_hidden_layers)
-        params["language_model"] = lm
-    return params
+
+def unstack_for_config(flat: dict, config: Config) -> dict:
+    for prefix, n in _scanned_stacks(config):
+        flat = unstack_scanned_layers(flat, prefix, n)
+    return flat
 
 
 def load_pretrained(path: str | os.PathLike, dtype: str = "float32", param_dtype: str | None = None, **config_overrides) -> tuple[Qwen2_5_VLModel, dict]:
@@ -235,7 +226,7 @@ def load_pretrained(path: str | os.PathLike, dtype: str = "float32", param_dtype
 
 
 def flax_to_hf(params: dict, config: Config) -> dict[str, np.ndarray]:
-    flat = layers.flatten_names(unstack_for_config(params, config))
+    flat = unstack_for_config(layers.flatten_names(params), config)
     out = {}
     for rule in conversion_rules(config):
         out[rule.hf_name] = np.ascontiguousarray(rule.to_hf(np.asarray(flat[rule.flax_name])))
