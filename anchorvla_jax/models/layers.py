@@ -156,11 +156,18 @@ def attention(
     mask, 'xla' otherwise). Softmax runs in float32 either way.
     """
     impl = implementation
+    if impl not in ("xla", "cudnn", "auto"):
+        raise ValueError(f"attention implementation must be 'xla', 'cudnn' or 'auto', got {implementation!r}")
     if impl == "auto":
         on_gpu = jax.default_backend() == "gpu"
-        impl = "cudnn" if on_gpu and query.dtype in (jnp.bfloat16, jnp.float16) and mask is None else "xla"
-    if impl not in ("xla", "cudnn"):
-        raise ValueError(f"attention implementation must be 'xla', 'cudnn' or 'auto', got {implementation!r}")
+        if on_gpu and query.dtype in (jnp.bfloat16, jnp.float16) and mask is None:
+            try:
+                return jax.nn.dot_product_attention(
+                    query, key, value, is_causal=is_causal, scale=scale, implementation="cudnn"
+                )
+            except (ValueError, NotImplementedError, RuntimeError):
+                pass  # a shape, layout or cuDNN version cuDNN's fused kernel does not take: 'auto' falls back
+        impl = "xla"
     return jax.nn.dot_product_attention(
         query, key, value, mask=mask, is_causal=is_causal, scale=scale, implementation=impl
     )
