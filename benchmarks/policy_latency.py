@@ -21,6 +21,40 @@ from anchorvla_jax.models.policy_inputs import PromptBuilder
 from anchorvla_jax.training import config as config_lib
 
 
+def time_variant(variant: str, args) -> dict:
+    c = config_lib.base_config()
+    c.model.variant = variant
+    c.model.param_dtype = "bfloat16"
+    if args.tiny:
+        config_lib.use_tiny_sizes(c.model)
+    policy = config_lib.policy_config(c.model)
+    model = P.AnchorVLA4D(policy)
+    t0 = time.perf_counter()
+    params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    jax.block_until_ready(params)
+    init_s = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (1, policy.num_views, policy.image_size, policy.image_size, 3), dtype=np.uint8)
+    obs = {**PromptBuilder(policy)(["put the spoon on the towel"]), "images": images, "state": np.zeros((1, 7), np.float32)}
+    obs = jax.device_put(obs)
+    act = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))
+    t0 = time.perf_counter()
+    jax.block_until_ready(act(params, obs, jax.random.PRNGKey(0)))
+    compile_s = time.perf_counter() - t0
+    for _ in range(3):
+        jax.block_until_ready(act(params, obs, jax.random.PRNGKey(1)))
+    times = []
+    for i in range(args.iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(act(params, obs, jax.random.PRNGKey(i)))
+        times.append((time.perf_counter() - t0) * 1e3)
+    med, p90 = float(np.median(times)), float(np.percentile(times, 90))
+    n_params = P.layers.count_params(params)
+    print(f"{variant}: {n_params / 1e9:.3f}B params, median {med:.1f} ms, p90 {p90:.1f} ms (compile {compile_s:.0f}s)", flush=True)
+    return {"median_ms": med, "p90_ms": p90, "min_ms": float(np.min(times)), "compile_s": compile_s, "init_s": init_s,
+            "params": n_params}
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", default="anchor4d,anchor")
@@ -30,37 +64,14 @@ def main():
     args = parser.parse_args()
     results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__}
     for variant in args.variants.split(","):
-        c = config_lib.base_config()
-        c.model.variant = variant
-        c.model.param_dtype = "bfloat16"
-        if args.tiny:
-            config_lib.use_tiny_sizes(c.model)
-        policy = config_lib.policy_config(c.model)
-        model = P.AnchorVLA4D(policy)
-        t0 = time.perf_counter()
-        params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
-        jax.block_until_ready(params)
-        init_s = time.perf_counter() - t0
-        rng = np.random.default_rng(0)
-        images = rng.integers(0, 256, (1, policy.num_views, policy.image_size, policy.image_size, 3), dtype=np.uint8)
-        obs = {**PromptBuilder(policy)(["put the spoon on the towel"]), "images": images, "state": np.zeros((1, 7), np.float32)}
-        obs = jax.device_put(obs)
-        act = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))
-        t0 = time.perf_counter()
-        jax.block_until_ready(act(params, obs, jax.random.PRNGKey(0)))
-        compile_s = time.perf_counter() - t0
-        for _ in range(3):
-            jax.block_until_ready(act(params, obs, jax.random.PRNGKey(1)))
-        times = []
-        for i in range(args.iters):
-            t0 = time.perf_counter()
-            jax.block_until_ready(act(params, obs, jax.random.PRNGKey(i)))
-            times.append((time.perf_counter() - t0) * 1e3)
-        med, p90 = float(np.median(times)), float(np.percentile(times, 90))
-        n_params = P.layers.count_params(params)
-        results[variant] = {"median_ms": med, "p90_ms": p90, "compile_s": compile_s, "init_s": init_s, "params": n_params}
-        print(f"{variant}: {n_params / 1e9:.3f}B params, median {med:.1f} ms, p90 {p90:.1f} ms (compile {compile_s:.0f}s)", flush=True)
-        del params
+        try:
+            results[variant] = time_variant(variant, args)
+        except Exception as e:  # one variant failing (say, a kernel the GPU refuses) still leaves the others
+            results[variant] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+            print(f"{variant}: FAILED {results[variant]['error']}", flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(results, f, indent=2)
     print(json.dumps(results, indent=2))
     if args.out:
         with open(args.out, "w") as f:

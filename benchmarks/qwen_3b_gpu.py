@@ -41,6 +41,17 @@ def median_ms(fn, warmup=3, iters=20):
     return float(np.median(times)), float(np.percentile(times, 90))
 
 
+def time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, denom, iters):
+    """(relative error vs the float32 reference, median ms, p90 ms) of our jitted bf16 forward."""
+    model16 = q.Qwen2_5_VLModel(config.replace(dtype="bfloat16", param_dtype="bfloat16", attention_impl=impl))
+    fwd16 = jax.jit(lambda p, i, m, pv: model16.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv,
+                                                      image_grid_thw=grid))
+    out16 = np.asarray(fwd16(params16, *dev_inputs).astype(jnp.float32))
+    err16 = float(np.abs(out16[valid] - theirs[valid]).max() / denom)
+    med, p90 = median_ms(lambda: fwd16(params16, *dev_inputs).block_until_ready(), iters=iters)
+    return err16, med, p90
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=None)
@@ -103,13 +114,14 @@ def main():
     del params32
     results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "seq_len": int(batch["input_ids"].shape[1]),
                "fp32_rel_err": err32, "jax": jax.__version__, "transformers": transformers.__version__, "torch": torch.__version__}
+    dev_inputs = [jax.device_put(x) for x in (batch["input_ids"], batch["attention_mask"], pix["pixel_values"])]
     for impl in args.impls.split(",") if jax.default_backend() == "gpu" else ("xla",):
-        model16 = q.Qwen2_5_VLModel(config.replace(dtype="bfloat16", param_dtype="bfloat16", attention_impl=impl))
-        fwd16 = jax.jit(lambda p, i, m, pv: model16.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=grid))
-        dev_inputs = [jax.device_put(x) for x in (batch["input_ids"], batch["attention_mask"], pix["pixel_values"])]
-        out16 = np.asarray(fwd16(params16, *dev_inputs).astype(jnp.float32))
-        err16 = float(np.abs(out16[valid] - theirs[valid]).max() / denom)
-        med, p90 = median_ms(lambda: fwd16(params16, *dev_inputs).block_until_ready(), iters=args.iters)
+        try:
+            err16, med, p90 = time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, denom, args.iters)
+        except Exception as e:  # one attention implementation failing still leaves the other's figures
+            results[f"bf16_{impl}_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+            print(f"ours bf16 attention={impl}: FAILED {results[f'bf16_{impl}_error']}", flush=True)
+            continue
         results[f"bf16_{impl}_rel_err"] = err16
         results[f"jax_bf16_{impl}_ms_median"] = med
         results[f"jax_bf16_{impl}_ms_p90"] = p90
