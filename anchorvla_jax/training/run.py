@@ -60,4 +60,9 @@ def train(c: ml_collections.ConfigDict) -> dict:
     summary = loop.run(train_setup, loop_cfg)
     if jax.process_index() == 0:
         (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+        from anchorvla_jax.training.plots import plot_curves
+
+        png = plot_curves(workdir / "metrics.jsonl", workdir / "loss.png", title=f"{workdir.name}: diffusion loss")
+        if png is not None:
+            log.info("loss curve: %s", png)
     return summary
