@@ -8,8 +8,9 @@ one batch on one accelerator.
 It goes through `eval.py`'s own `run_evaluation` (same env, rollout loop, metrics, table and JSON) with a
 `PolicyRuntime` built from random weights (`configs/bridge_anchor4d.py`, bf16 compute, fp32 weights as a
 training checkpoint restores them) instead of one restored from disk; the restore itself is not timed.
-The first run includes compilation (env reset and step, the policy's jitted call); `--repeat` runs the
-same evaluation again, compiled, and reports both.
+Compilation (env reset and step, the policy's jitted call, at the evaluation's batch size) is done first on a
+throw-away batch and reported apart (`--no-warmup` times it inside the evaluation instead); `--repeat` runs the
+evaluation a second time.
 """
 
 from __future__ import annotations
@@ -41,12 +42,29 @@ def identity_statistics() -> dict:
     return {"action": act, "state": state}
 
 
+def warm_up(env, runtime, batch_size: int) -> float:
+    """Compiles what the evaluation runs (env reset and step, the policy call) at its batch size, on a
+    throw-away episode batch; returns the seconds it took."""
+    t0 = time.perf_counter()
+    task_ids = np.arange(batch_size, dtype=np.int32) % 4
+    episode_ids = np.arange(batch_size, dtype=np.int32) // 4 % 24
+    state = env.reset(jax.random.PRNGKey(12345), episode_ids, task_ids)
+    memory = runtime.initial_memory(task_ids, jax.random.split(jax.random.PRNGKey(1), batch_size))
+    observation = {"image": state.obs.get("image"), "state": state.obs["state"], "env_state": state}
+    actions, memory = runtime.act(observation, memory)
+    memory = runtime.observe(observation, memory)
+    jax.block_until_ready(env.step(state, actions[:, 0]))
+    return time.perf_counter() - t0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=24)
     parser.add_argument("--max-steps", type=int, default=120)
     parser.add_argument("--image-size", type=int, default=224)
-    parser.add_argument("--repeat", action="store_true", help="run the compiled evaluation a second time")
+    parser.add_argument("--repeat", action="store_true", help="run the evaluation a second time")
+    parser.add_argument("--no-warmup", action="store_true",
+                        help="time the first evaluation cold (compilation included) instead of compiling first")
     parser.add_argument("--tiny", action="store_true", help="tiny model sizes, to smoke-test on a CPU")
     parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
     args = parser.parse_args(argv)
@@ -70,25 +88,27 @@ def main(argv=None):
     summary = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,
                "params": P.layers.count_params(params), "init_s": init_s, "episodes": 4 * args.episodes,
                "max_steps": args.max_steps, "image_size": args.image_size, "runs": []}
-    env = None
+    from anchorvla_jax.evaluation import rollout
+
+    env = rollout.make_env(args.image_size, args.max_steps)
+    if not args.no_warmup:
+        summary["warmup_s"] = warm_up(env, runtime, 4 * args.episodes)
+        print(f"warm-up (compiling env reset, env step and the policy call at batch {4 * args.episodes}): "
+              f"{summary['warmup_s']:.1f} s", flush=True)
     for attempt in range(2 if args.repeat else 1):
         runtime.latencies.clear()
         text = io.StringIO()
         t0 = time.perf_counter()
-        if env is None:
-            from anchorvla_jax.evaluation import rollout
-
-            env = rollout.make_env(args.image_size, args.max_steps)
         results = cli.run_evaluation(eval_args, out=text, env=env, policy=runtime)
         wall = time.perf_counter() - t0
         lat = results["summary"]["latency"]
-        run = {"compiled_before": attempt > 0, "wall_s": wall, "rollout_wall_s": results["summary"]["wall_s"],
+        run = {"compiled_before": attempt > 0 or not args.no_warmup, "wall_s": wall, "rollout_wall_s": results["summary"]["wall_s"],
                "policy_calls": lat["calls"], "policy_first_call_s": lat["first_call_s"],
                "policy_median_s": lat["median_s"], "policy_total_s": float(np.sum(runtime.latencies)),
                "episodes": len(results["episodes"])}
         summary["runs"].append(run)
         print(text.getvalue(), flush=True)
-        print(f"run {attempt + 1} ({'compiled' if attempt else 'cold'}): {run['episodes']} episodes x {args.max_steps} "
+        print(f"run {attempt + 1} ({'compiled' if run['compiled_before'] else 'cold'}): {run['episodes']} episodes x {args.max_steps} "
               f"steps in {wall:.1f} s (rollout {run['rollout_wall_s']:.1f} s; policy {run['policy_total_s']:.1f} s over "
               f"{run['policy_calls']} calls, median {run['policy_median_s'] * 1e3:.0f} ms, first "
               f"{run['policy_first_call_s']:.1f} s)", flush=True)

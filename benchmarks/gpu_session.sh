@@ -22,10 +22,10 @@ for spec in "$@"; do
   limit=${spec##*:}
   case $stage in
     check) cmd=(python3 -c "import jax, flax, optax, orbax.checkpoint, transformers, torch, mujoco, grain, ml_collections, tensorflow_datasets, array_record; from mujoco import mjx; import anchorvla_jax.evaluation.cli, anchorvla_jax.training.setup; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'transformers', transformers.__version__, 'torch', torch.__version__)") ;;
-    qwen) cmd=(env XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/qwen_3b_gpu.py --out "$OUT/qwen_3b.json") ;;
+    qwen) cmd=(env XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/qwen_3b_gpu.py --impls "${QWEN_IMPLS:-xla}" --out "$OUT/qwen_3b.json") ;;
     policy) cmd=(python3 benchmarks/policy_latency.py --variants anchor4d,anchor --out "$OUT/policy_latency.json") ;;
     sim) cmd=(python3 -m anchorvla_jax.sim.bench --batch-sizes 1024 --image-size 224 --steps 10 --repeats 2 --modes physics,render) ;;
-    eval) cmd=(python3 benchmarks/eval_full_gpu.py --repeat --out "$OUT/eval_full.json") ;;
+    eval) cmd=(python3 benchmarks/eval_full_gpu.py --out "$OUT/eval_full.json") ;;
     train)
       # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit).
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
