@@ -40,3 +40,37 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     assert params[name]["distinct_shards"] == 4, params[name]
     sharded = [k for k, v in params.items() if "fsdp" in v["spec"]]
     assert len(sharded) > len(params) // 2, f"only {len(sharded)} of {len(params)} parameters are sharded"
+
+    # Issue 8 on CPU: the checkpoint the 8-device run wrote (parameters sharded over fsdp=4) restores in this
+    # one-device process onto one-device shardings, holds the one-device run's parameters, and gives the same
+    # loss on the same batch.
+    import jax
+
+    import _tiny
+    from anchorvla_jax.training import loop, setup
+    from anchorvla_jax.training.checkpoint import Checkpointer
+
+    config = _tiny.tiny_config(str(tmp_root / "multidevice_restore"), store_dir)
+    ts, _ = setup.build(config)
+    shardings = loop.train_state_shardings(ts)
+    abstract = jax.tree_util.tree_map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                      jax.eval_shape(loop.fresh_state_fn(ts), jax.random.PRNGKey(0)), shardings)
+    states = {}
+    for name, workdir in (("eight", multidevice_run["workdir"]), ("one", single)):
+        ckpt = Checkpointer(workdir / "checkpoints", async_save=False)
+        try:
+            states[name], _, _ = ckpt.restore(abstract)
+        finally:
+            ckpt.close()
+        assert int(states[name].step) == MULTIDEVICE_STEPS
+        assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(states[name].params))
+    flat8, flat1 = _tiny.flat(states["eight"].params), _tiny.flat(states["one"].params)
+    assert flat8.keys() == flat1.keys()
+    worst = max(float(np.max(np.abs(np.asarray(flat8[k]) - np.asarray(flat1[k])))) for k in flat1)
+    # Adam normalises each gradient, so where a gradient is near zero the two runs' last-bit differences can
+    # move a parameter by a fraction of the learning rate (1e-3) per step: bounded by half a step's size.
+    assert worst < 5e-4, worst
+    batch = ts.to_device(next(ts.batches))
+    loss = jax.jit(lambda p: ts.loss_fn(p, batch, jax.random.PRNGKey(3))[0])
+    loss8, loss1 = float(loss(states["eight"].params)), float(loss(states["one"].params))
+    assert np.isfinite(loss1) and abs(loss8 - loss1) <= 1e-5 * max(1.0, abs(loss1)), (loss8, loss1)
