@@ -34,7 +34,7 @@ from anchorvla_jax.training import config as config_lib
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 
 
-def identity_statistics() -> dict:
+def bridge_like_statistics() -> dict:
     """Bounds that map the normalised [-1, 1] actions to small end-effector deltas (BridgeData V2's
     q01 / q99 are about +-0.03 m and +-0.1 rad); the gripper spans 0..1."""
     act = {"q01": [-0.03] * 3 + [-0.1] * 3 + [0.0], "q99": [0.03] * 3 + [0.1] * 3 + [1.0]}
@@ -77,7 +77,7 @@ def main(argv=None):
     params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0
-    runtime = rt.PolicyRuntime(policy_config, params, identity_statistics(), rt.RuntimeOptions(), experiment_config=c,
+    runtime = rt.PolicyRuntime(policy_config, params, bridge_like_statistics(), rt.RuntimeOptions(), experiment_config=c,
                                checkpoint="random-init (configs/bridge_anchor4d.py)")
     out_json = args.out or "/tmp/eval_full_gpu.json"
     eval_args = cli.parse_args([

@@ -117,8 +117,7 @@ def main(argv=None):
         ts, cfg = setup_lib.build(c, batches=iter(()), stats={})
         shardings = loop.train_state_shardings(ts)
         if args.compile_only:
-            abstract = jax.tree_util.tree_map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
-                                              jax.eval_shape(loop.fresh_state_fn(ts), jax.random.PRNGKey(0)), shardings)
+            abstract = loop.abstract_train_state(ts, shardings)
             t0 = time.perf_counter()
             with ts.mesh:
                 compiled = loop.jit_train_step(ts, 1, shardings).lower(abstract, ts.to_device(host)).compile()

@@ -128,7 +128,8 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
     summary = metrics.summarize(result["episodes"])
     summary["latency"] = policy.latency_summary()
     summary["wall_s"] = result["wall_s"]
-    label = args.label or (args.policy if args.policy != "model" or not args.checkpoint else pathlib.Path(args.checkpoint).name)
+    from_checkpoint = args.policy == "model" and args.checkpoint
+    label = args.label or (pathlib.Path(args.checkpoint).name if from_checkpoint else args.policy)
     settings = {
         "policy": policy.describe(), "label": label, "tasks": [tasks_lib.TASK_NAMES[t] for t in task_ids],
         "episodes": args.episodes, "seeds": seeds, "max_steps": max_steps or "per-task", "image_size": size,

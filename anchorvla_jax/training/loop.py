@@ -129,6 +129,13 @@ def fresh_state_fn(setup: TrainSetup) -> Callable[[jax.Array], TrainState]:
     return fresh_state
 
 
+def abstract_train_state(setup: TrainSetup, state_shardings: TrainState, seed: int = 0) -> TrainState:
+    """Shapes, dtypes and shardings of the train state, nothing allocated: the target of a checkpoint
+    restore and of ahead-of-time compilation."""
+    shapes = jax.eval_shape(fresh_state_fn(setup), jax.random.PRNGKey(seed))
+    return jax.tree_util.tree_map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, state_shardings)
+
+
 def jit_train_step(setup: TrainSetup, grad_accum_steps: int, state_shardings: TrainState) -> Callable:
     """The jitted `(state, device batch) -> (state, metrics)` with the state donated: what the loop runs
     and what benchmarks/train_step_gpu.py times."""
@@ -150,10 +157,7 @@ def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
     param_shardings, opt_shardings = state_shardings.params, state_shardings.opt_state
     fresh_state = fresh_state_fn(setup)
     checkpointer = ckpt_lib.Checkpointer(os.path.join(cfg.workdir, "checkpoints"), cfg.keep_checkpoints, cfg.async_checkpoints)
-    abstract_state = jax.eval_shape(fresh_state, jax.random.PRNGKey(cfg.seed))
-    abstract_state = jax.tree_util.tree_map(
-        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_shardings
-    )
+    abstract_state = abstract_train_state(setup, state_shardings, cfg.seed)
     fingerprint = setup.meta.get("model_fingerprint")
     if checkpointer.latest_step() is not None:
         state, data_state, _ = checkpointer.restore(abstract_state, expect_fingerprint=fingerprint)

@@ -53,8 +53,7 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     config = _tiny.tiny_config(str(tmp_root / "multidevice_restore"), store_dir)
     ts, _ = setup.build(config)
     shardings = loop.train_state_shardings(ts)
-    abstract = jax.tree_util.tree_map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                                      jax.eval_shape(loop.fresh_state_fn(ts), jax.random.PRNGKey(0)), shardings)
+    abstract = loop.abstract_train_state(ts, shardings)
     states = {}
     for name, workdir in (("eight", multidevice_run["workdir"]), ("one", single)):
         ckpt = Checkpointer(workdir / "checkpoints", async_save=False)
