@@ -162,7 +162,6 @@ def write_dataset(episodes: Sequence[dict], out_dir, image_size: int, split: str
 
     from array_record.python import array_record_module
 
-    tfds = _tfds()
     features = bridge_features(image_size)
     zero_jpeg = _encode_jpeg(np.zeros((image_size, image_size, 3), np.uint8))
     version_dir = pathlib.Path(out_dir) / DATASET_NAME / "1.0.0"

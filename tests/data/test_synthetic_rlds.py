@@ -53,7 +53,7 @@ def test_writer_round_trips_through_reader_and_tfds_data_source(tmp_path):
 
     import tensorflow_datasets as tfds
 
-    source = tfds.data_source(f"sim_demos:1.0.0", data_dir=str(tmp_path), split="train")
+    source = tfds.data_source("sim_demos:1.0.0", data_dir=str(tmp_path), split="train")
     assert len(source) == 4 and source[3]["steps"][4]["observation"]["image_0"].shape == (24, 24, 3)
 
 

@@ -5,7 +5,6 @@ All use the session's physics-only env with batches of SMALL_BATCH envs (one com
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from anchorvla_jax.sim import tasks
 from tests.sim.conftest import SMALL_BATCH

@@ -19,6 +19,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 _STORE_ROOT = pathlib.Path(tempfile.mkdtemp(prefix="anchorvla_training_tests_"))
 
 MULTIDEVICE_STEPS = 20
+MESH_8 = {"mesh.data": 2, "mesh.fsdp": 4}  # the 8-fake-device mesh of test_multidevice
 
 
 def subprocess_env(devices: int = 1, fast_compile: bool = False) -> dict:
@@ -44,8 +45,6 @@ def subprocess_env(devices: int = 1, fast_compile: bool = False) -> dict:
 
 
 def entry_command(workdir, store, *args, settings: dict | None = None) -> list[str]:
-    import json
-
     command = [sys.executable, str(HERE / "_train_entry.py"), "--workdir", str(workdir), "--store", str(store)]
     for key, value in (settings or {}).items():
         command += ["--set", f"{key}={json.dumps(value)}"]

@@ -3,6 +3,9 @@ for observation (and, on request, for fault injection) and runs the real `setup.
 
     python tests/training/_train_entry.py --workdir W --store S [--set train.total_steps=4 ...]
         [--record frames.jsonl] [--stall-after K] [--nan-at K] [--dump params.npz] [--summary out.json]
+    python tests/training/_train_entry.py --workdir W --store S --restore-from RUN --restore-report out.json
+        (no training: restores RUN's latest checkpoint onto this process's mesh and reports the loss of the
+        first batch, the parameters' sharding and checksums)
 """
 
 from __future__ import annotations
@@ -61,18 +64,24 @@ def parse_value(text: str):
         return text
 
 
+def param_layouts(params):
+    """(name, leaf, partition spec, number of distinct shards) of each parameter, in tree order."""
+    import jax
+
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        name = "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+        shards = {tuple((s.start, s.stop) for s in shard.index) for shard in leaf.addressable_shards}
+        yield name, leaf, str(leaf.sharding.spec), len(shards)
+
+
 def capture_initial_params(sink: dict):
     """A `post_init` hook that records the freshly initialised parameters (host copies and their device
     shardings) and returns them unchanged."""
-    import jax
     import numpy as np
 
     def hook(params):
-        for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-            name = "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-            shards = {tuple((s.start, s.stop) for s in shard.index) for shard in leaf.addressable_shards}
-            sink[name] = {"value": np.asarray(leaf), "spec": str(leaf.sharding.spec), "shape": list(leaf.shape),
-                          "distinct_shards": len(shards)}
+        for name, leaf, spec, distinct in param_layouts(params):
+            sink[name] = {"value": np.asarray(leaf), "spec": spec, "shape": list(leaf.shape), "distinct_shards": distinct}
         return params
 
     return hook
@@ -92,6 +101,33 @@ def build_and_run(workdir, store, settings: dict, record=None, stall_after=None,
     return loop.run(train_setup, loop_cfg), config
 
 
+def restore_and_report(workdir, store, settings: dict, run_dir, report_path) -> None:
+    """Restores `run_dir`'s latest checkpoint onto the shardings of this process's mesh (as `settings` set it)
+    and writes a JSON report: the step, the loss of the first batch of a fresh iterator under PRNGKey(3), each
+    parameter's partition spec and number of distinct shards, and per-parameter sums for comparison."""
+    import jax
+    import numpy as np
+
+    import _tiny
+    from anchorvla_jax.training import loop, setup
+    from anchorvla_jax.training.checkpoint import Checkpointer
+
+    config = _tiny.tiny_config(workdir, store, **settings)
+    ts, _ = setup.build(config)
+    shardings = loop.train_state_shardings(ts)
+    ckpt = Checkpointer(pathlib.Path(run_dir) / "checkpoints", async_save=False)
+    try:
+        state, _, _ = ckpt.restore(loop.abstract_train_state(ts, shardings))
+    finally:
+        ckpt.close()
+    batch = ts.to_device(next(ts.batches))
+    loss = float(jax.jit(lambda p: ts.loss_fn(p, batch, jax.random.PRNGKey(3))[0])(state.params))
+    params = {name: {"spec": spec, "distinct_shards": distinct, "sum": float(np.asarray(leaf, np.float64).sum())}
+              for name, leaf, spec, distinct in param_layouts(state.params)}
+    report = {"device_count": jax.device_count(), "step": int(state.step), "loss": loss, "params": params}
+    pathlib.Path(report_path).write_text(json.dumps(report))
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--workdir", required=True)
@@ -103,6 +139,8 @@ def main(argv=None):
     parser.add_argument("--nan-at", type=int)
     parser.add_argument("--summary")
     parser.add_argument("--shardings", help="write the initial parameters' shardings here (JSON)")
+    parser.add_argument("--restore-from", help="restore this run's latest checkpoint instead of training")
+    parser.add_argument("--restore-report", help="with --restore-from: write the report here (JSON)")
     args = parser.parse_args(argv)
     settings = {}
     for item in args.set:
@@ -110,6 +148,9 @@ def main(argv=None):
         settings[key] = parse_value(value)
         if isinstance(settings[key], list):
             settings[key] = tuple(settings[key])
+    if args.restore_from:
+        restore_and_report(args.workdir, args.store, settings, args.restore_from, args.restore_report)
+        return
     initial = {} if args.shardings else None
     summary, _ = build_and_run(args.workdir, args.store, settings, args.record, args.stall_after, args.nan_at,
                                args.stall_marker, initial)

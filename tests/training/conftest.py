@@ -15,7 +15,7 @@ import pytest
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _harness import _CACHE, _STORE_ROOT, MULTIDEVICE_STEPS, REFERENCE_STEPS, entry_command, subprocess_env  # noqa: E402
+from _harness import _CACHE, _STORE_ROOT, MESH_8, MULTIDEVICE_STEPS, REFERENCE_STEPS, entry_command, subprocess_env  # noqa: E402
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -67,7 +67,7 @@ def multidevice_run(request, store_dir):
     log = open(_STORE_ROOT / "multidevice_8.log", "w")
     command = entry_command(
         workdir, store_dir, "--shardings", _STORE_ROOT / "multidevice_8_shardings.json",
-        settings={"train.total_steps": MULTIDEVICE_STEPS, "train.checkpoint_every": 1000, "mesh.data": 2, "mesh.fsdp": 4},
+        settings={"train.total_steps": MULTIDEVICE_STEPS, "train.checkpoint_every": 1000, **MESH_8},
     )
     process = subprocess.Popen(command, env=subprocess_env(8, fast_compile=True), stdout=log, stderr=subprocess.STDOUT)
     yield {"process": process, "workdir": workdir, "log": _STORE_ROOT / "multidevice_8.log",

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import subprocess
 
 import numpy as np
 
 import _train_entry
-from _harness import MULTIDEVICE_STEPS
+from _harness import MESH_8, MULTIDEVICE_STEPS, entry_command, subprocess_env
 
 
 def _losses(workdir) -> list[float]:
@@ -21,6 +22,15 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     summary, _ = _train_entry.build_and_run(
         str(single), store_dir, {"train.total_steps": MULTIDEVICE_STEPS, "train.checkpoint_every": 1000})
     assert summary["end_step"] == MULTIDEVICE_STEPS
+    # The reverse direction, started now so that it overlaps the 8-device run: an 8-device process restores
+    # the one-device checkpoint onto its data=2, fsdp=4 shardings and reports the loss on the same batch.
+    report_path = tmp_root / "multidevice_reverse.json"
+    reverse_log = tmp_root / "multidevice_reverse.log"
+    with open(reverse_log, "w") as log:
+        reverse = subprocess.Popen(
+            entry_command(tmp_root / "multidevice_reverse", store_dir, "--restore-from", single,
+                          "--restore-report", report_path, settings=MESH_8),
+            env=subprocess_env(8, fast_compile=True), stdout=log, stderr=subprocess.STDOUT)
 
     process = multidevice_run["process"]
     rc = process.wait(timeout=600)
@@ -35,9 +45,9 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     assert shardings["device_count"] == 8
     params = shardings["params"]
     # A decoder MLP kernel: its embed axis is split over fsdp (4 distinct shards), replicated over data.
-    name = next(k for k in params if k.startswith("vlm/language_model/") and "mlp" in k and k.endswith("kernel"))
-    assert "fsdp" in params[name]["spec"], params[name]
-    assert params[name]["distinct_shards"] == 4, params[name]
+    kernel = next(k for k in params if k.startswith("vlm/language_model/") and "mlp" in k and k.endswith("kernel"))
+    assert "fsdp" in params[kernel]["spec"], params[kernel]
+    assert params[kernel]["distinct_shards"] == 4, params[kernel]
     sharded = [k for k, v in params.items() if "fsdp" in v["spec"]]
     assert len(sharded) > len(params) // 2, f"only {len(sharded)} of {len(params)} parameters are sharded"
 
@@ -73,3 +83,15 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     loss = jax.jit(lambda p: ts.loss_fn(p, batch, jax.random.PRNGKey(3))[0])
     loss8, loss1 = float(loss(states["eight"].params)), float(loss(states["one"].params))
     assert np.isfinite(loss1) and abs(loss8 - loss1) <= 1e-5 * max(1.0, abs(loss1)), (loss8, loss1)
+
+    # And the one-device checkpoint on eight devices: sharded over fsdp, the same values, the same loss.
+    assert reverse.wait(timeout=600) == 0, reverse_log.read_text()[-4000:]
+    report = json.loads(report_path.read_text())
+    assert report["device_count"] == 8 and report["step"] == MULTIDEVICE_STEPS
+    restored = report["params"]
+    assert "fsdp" in restored[kernel]["spec"] and restored[kernel]["distinct_shards"] == 4, restored[kernel]
+    sums = {key: float(np.asarray(leaf, np.float64).sum()) for key, leaf, _, _ in _train_entry.param_layouts(states["one"].params)}
+    assert restored.keys() == sums.keys()
+    for key, expected in sums.items():
+        assert restored[key]["sum"] == expected, (key, restored[key]["sum"], expected)
+    assert abs(report["loss"] - loss1) <= 1e-5 * max(1.0, abs(loss1)), (report["loss"], loss1)
