@@ -27,9 +27,12 @@ for spec in "$@"; do
     sim) cmd=(python3 -m anchorvla_jax.sim.bench --batch-sizes 1024 --image-size 224 --steps 10 --repeats 2 --modes physics,render) ;;
     eval) cmd=(python3 benchmarks/eval_full_gpu.py --out "$OUT/eval_full.json") ;;
     train)
-      # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit).
+      # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit). From
+      # the CPU memory analysis (docs/benchmarks.md): 48 GiB of state + 17.7 GiB + 0.26 GiB per sample, so
+      # about 280 samples fit 139 GiB and about 35 fit 78 GiB; the first candidate leaves a margin, since a
+      # compile that is then skipped costs minutes.
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
-      if [ "${mib:-0}" -gt 100000 ]; then batches=256,192,128; else batches=48,32,16; fi
+      if [ "${mib:-0}" -gt 100000 ]; then batches=192,128,64; else batches=24,16,8; fi
       cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 120)) --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
