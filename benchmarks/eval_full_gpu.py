@@ -65,6 +65,8 @@ def main(argv=None):
     parser.add_argument("--repeat", action="store_true", help="run the evaluation a second time")
     parser.add_argument("--no-warmup", action="store_true",
                         help="time the first evaluation cold (compilation included) instead of compiling first")
+    parser.add_argument("--flax-init", action="store_true",
+                        help="initialise through the model's own init (compiles the forward pass; slow at full size)")
     parser.add_argument("--tiny", action="store_true", help="tiny model sizes, to smoke-test on a CPU")
     parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
     args = parser.parse_args(argv)
@@ -74,7 +76,10 @@ def main(argv=None):
     policy_config = config_lib.policy_config(c.model)
     model = P.AnchorVLA4D(policy_config)
     t0 = time.perf_counter()
-    params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    if args.flax_init:
+        params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    else:  # the timing does not depend on the values; this init compiles no forward pass and saves minutes
+        params = P.timing_params(model, seed=0)
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0
     runtime = rt.PolicyRuntime(policy_config, params, bridge_like_statistics(), rt.RuntimeOptions(), experiment_config=c,
@@ -83,7 +88,7 @@ def main(argv=None):
     eval_args = cli.parse_args([
         "--episodes", str(args.episodes), "--seeds", "0", "--max_steps", str(args.max_steps),
         "--image_size", str(args.image_size), "--output", out_json.replace(".json", "_episodes.json"),
-        "--label", "anchor4d-random", "--no_progress",
+        "--label", "anchor4d-random",  # progress bar on: a run cut off by its time limit shows how far it got
     ])
     summary = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,
                "params": P.layers.count_params(params), "init_s": init_s, "episodes": 4 * args.episodes,

@@ -30,7 +30,10 @@ def time_variant(variant: str, args) -> dict:
     policy = config_lib.policy_config(c.model)
     model = P.AnchorVLA4D(policy)
     t0 = time.perf_counter()
-    params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    if args.flax_init:
+        params = jax.jit(lambda r: nn.meta.unbox(P.init_params(model, r)))(jax.random.PRNGKey(0))
+    else:  # the timing does not depend on the values; this init compiles no forward pass and saves minutes
+        params = P.timing_params(model, seed=0)
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0
     rng = np.random.default_rng(0)
@@ -60,6 +63,8 @@ def main():
     parser.add_argument("--variants", default="anchor4d,anchor")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--flax-init", action="store_true",
+                        help="initialise through the model's own init (compiles the forward pass; slow at full size)")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
     args = parser.parse_args()
     results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__}

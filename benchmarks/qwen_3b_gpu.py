@@ -3,16 +3,23 @@
     PYTHONPATH=. python benchmarks/qwen_3b_gpu.py [--out results.json]
 
 Random weights with the released shapes (transformers' own init), two 224x224 images (anchor and
-current) plus the anchor prompt. Reports:
-  * the relative error (max |ours - theirs| / max |theirs|) of the final hidden states in float32 and
-    with bfloat16 compute, against transformers in float32;
+current) plus the anchor prompt. Reports, against transformers in float32:
+  * the relative error (max |ours - theirs| / max |theirs|, and the relative Frobenius norm) of the final
+    hidden states in float32, with bfloat16 compute on float32 weights (the setting of the CPU parity test
+    and of training), and with bfloat16 weights (inference);
+  * the same errors for transformers' own bfloat16 forward, the yardstick for what bfloat16 costs at this
+    depth;
   * the median latency of our jitted bf16 forward at batch 1 and of transformers' bf16 forward
     (PyTorch eager, SDPA attention) on the same input, in the same process, on the same GPU.
+
+`--text-layers N` keeps the 3B widths with N decoder layers (the error-versus-depth study; on a CPU the
+full model and its float32 reference do not fit 24 GB together).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import os
@@ -41,14 +48,23 @@ def median_ms(fn, warmup=3, iters=20):
     return float(np.median(times)), float(np.percentile(times, 90))
 
 
-def time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, denom, iters):
-    """(relative error vs the float32 reference, median ms, p90 ms) of our jitted bf16 forward."""
-    model16 = q.Qwen2_5_VLModel(config.replace(dtype="bfloat16", param_dtype="bfloat16", attention_impl=impl))
-    fwd16 = jax.jit(lambda p, i, m, pv: model16.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv,
-                                                      image_grid_thw=grid))
-    out16 = np.asarray(fwd16(params16, *dev_inputs).astype(jnp.float32))
-    err16 = float(np.abs(out16[valid] - theirs[valid]).max() / denom)
-    med, p90 = median_ms(lambda: fwd16(params16, *dev_inputs).block_until_ready(), iters=iters)
+def errors(ours, theirs, valid) -> dict:
+    """max |ours - theirs| / max |theirs| and ||ours - theirs|| / ||theirs|| over the valid tokens."""
+    a, b = np.asarray(ours, np.float64)[valid], np.asarray(theirs, np.float64)[valid]
+    return {"max": float(np.abs(a - b).max() / np.abs(b).max()), "fro": float(np.linalg.norm(a - b) / np.linalg.norm(b))}
+
+
+def bf16_forward(config, impl, param_dtype, grid):
+    model16 = q.Qwen2_5_VLModel(config.replace(dtype="bfloat16", param_dtype=param_dtype, attention_impl=impl))
+    return jax.jit(lambda p, i, m, pv: model16.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv,
+                                                     image_grid_thw=grid))
+
+
+def time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, iters, warmup):
+    """(errors vs the float32 reference, median ms, p90 ms) of our jitted forward with bf16 weights."""
+    fwd16 = bf16_forward(config, impl, "bfloat16", grid)
+    err16 = errors(fwd16(params16, *dev_inputs).astype(jnp.float32), theirs, valid)
+    med, p90 = median_ms(lambda: fwd16(params16, *dev_inputs).block_until_ready(), warmup=warmup, iters=iters)
     return err16, med, p90
 
 
@@ -56,12 +72,16 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default=None)
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--preset", default="3b", help="a smaller preset smoke-tests this script on a CPU")
     parser.add_argument("--impls", default="xla,cudnn", help="attention implementations to time on a GPU")
+    parser.add_argument("--text-layers", type=int, default=None, help="decoder layers (default: the preset's)")
     args = parser.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
 
     config = q.Config.preset(args.preset)
+    if args.text_layers:
+        config = config.replace(text=dataclasses.replace(config.text, num_hidden_layers=args.text_layers))
     rng = np.random.default_rng(0)
     tok = q.ByteTokenizer(config.tokens)
     proc = q.ImageProcessor()
@@ -104,28 +124,34 @@ def main():
     fwd32 = jax.jit(lambda p, i, m, pv: model32.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=grid))
     ours32 = np.asarray(fwd32(params32, batch["input_ids"], batch["attention_mask"], pix["pixel_values"]))
     valid = batch["attention_mask"].astype(bool)
-    denom = np.abs(theirs[valid]).max()
-    err32 = float(np.abs(ours32[valid] - theirs[valid]).max() / denom)
-    print(f"float32 relative error {err32:.3e}", flush=True)
+    err32 = errors(ours32, theirs, valid)
+    print(f"float32 relative error {err32['max']:.3e} (Frobenius {err32['fro']:.3e})", flush=True)
+    results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "seq_len": int(batch["input_ids"].shape[1]),
+               "text_layers": config.text.num_hidden_layers, "fp32_rel_err": err32["max"], "fp32_rel_err_fro": err32["fro"],
+               "jax": jax.__version__, "transformers": transformers.__version__, "torch": torch.__version__}
+
+    # ---------------- ours, bf16 compute on float32 weights (the parity test's and training's setting)
+    jax.config.update("jax_default_matmul_precision", "default")
+    dev_inputs = [jax.device_put(x) for x in (batch["input_ids"], batch["attention_mask"], pix["pixel_values"])]
+    err = errors(bf16_forward(config, "xla", "float32", grid)(params32, *dev_inputs).astype(jnp.float32), theirs, valid)
+    results["bf16_compute_fp32_weights_rel_err"], results["bf16_compute_fp32_weights_rel_err_fro"] = err["max"], err["fro"]
+    print(f"ours bf16 compute, float32 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
 
     # ---------------- ours, bf16 compute with bf16 weights (inference setting)
-    jax.config.update("jax_default_matmul_precision", "default")
     params16 = jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), params32)
     del params32
-    results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "seq_len": int(batch["input_ids"].shape[1]),
-               "fp32_rel_err": err32, "jax": jax.__version__, "transformers": transformers.__version__, "torch": torch.__version__}
-    dev_inputs = [jax.device_put(x) for x in (batch["input_ids"], batch["attention_mask"], pix["pixel_values"])]
     for impl in args.impls.split(",") if jax.default_backend() == "gpu" else ("xla",):
         try:
-            err16, med, p90 = time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, denom, args.iters)
+            err16, med, p90 = time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, args.iters, args.warmup)
         except Exception as e:  # one attention implementation failing still leaves the other's figures
             results[f"bf16_{impl}_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
             print(f"ours bf16 attention={impl}: FAILED {results[f'bf16_{impl}_error']}", flush=True)
             continue
-        results[f"bf16_{impl}_rel_err"] = err16
+        results[f"bf16_{impl}_rel_err"], results[f"bf16_{impl}_rel_err_fro"] = err16["max"], err16["fro"]
         results[f"jax_bf16_{impl}_ms_median"] = med
         results[f"jax_bf16_{impl}_ms_p90"] = p90
-        print(f"ours bf16 attention={impl}: rel err {err16:.3e}, latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)
+        print(f"ours bf16 weights, attention={impl}: rel err {err16['max']:.3e} (Frobenius {err16['fro']:.3e}), "
+              f"latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)
     del params16
 
     # ---------------- transformers bf16 latency, SDPA attention, same GPU, same process
@@ -137,11 +163,16 @@ def main():
 
     def hf_call():
         with torch.no_grad():
-            hf.model(**hf_kwargs)
+            out = hf.model(**hf_kwargs)
         if device == "cuda":
             torch.cuda.synchronize()
+        return out
 
-    med, p90 = median_ms(hf_call, iters=args.iters)
+    err = errors(hf_call().last_hidden_state.float().cpu().numpy(), theirs, valid)
+    results["torch_bf16_rel_err"], results["torch_bf16_rel_err_fro"] = err["max"], err["fro"]
+    print(f"transformers bf16 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
+
+    med, p90 = median_ms(hf_call, warmup=args.warmup, iters=args.iters)
     results["torch_bf16_sdpa_ms_median"] = med
     results["torch_bf16_sdpa_ms_p90"] = p90
     print(f"transformers bf16 sdpa: latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)

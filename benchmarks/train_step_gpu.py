@@ -18,6 +18,7 @@ has free is skipped without running, and an out-of-memory error at run time move
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -29,6 +30,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.95")
 import jax
 import numpy as np
 
+from anchorvla_jax.models import policy as P
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import loop
 from anchorvla_jax.training import setup as setup_lib
@@ -96,6 +98,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=10, help="timed steps per batch size (after 2 warm-up steps)")
     parser.add_argument("--deadline-s", type=float, default=1e9)
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
+    parser.add_argument("--flax-init", action="store_true",
+                        help="initialise through the model's own init (compiles the forward pass; slow at full size) "
+                             "instead of policy.timing_params")
     parser.add_argument("--compile-only", action="store_true",
                         help="compile against abstract shapes and report the compiled memory (no state is allocated)")
     parser.add_argument("--all-sizes", action="store_true", help="time every size, not only the largest that runs")
@@ -115,6 +120,9 @@ def main(argv=None):
         c = make_config(batch_size, args.tiny, store_dir)
         host = synthetic_batch(batch_size, c.model.image_size, c.model.action_horizon)
         ts, cfg = setup_lib.build(c, batches=iter(()), stats={})
+        if not args.flax_init:  # the step's time does not depend on the values; its compile-free init saves minutes
+            model = P.AnchorVLA4D(config_lib.policy_config(c.model))
+            ts = dataclasses.replace(ts, init_params=lambda rng, model=model: P.timing_params(model, seed=0))
         shardings = loop.train_state_shardings(ts)
         if args.compile_only:
             abstract = loop.abstract_train_state(ts, shardings)

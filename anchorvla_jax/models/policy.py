@@ -269,6 +269,39 @@ def abstract_params(model: AnchorVLA4D, boxed: bool = True) -> Any:
     return params if boxed else nn.meta.unbox(params)
 
 
+def timing_params(model: AnchorVLA4D, seed: int = 0, std: float = 0.02, shardings: Any = None) -> dict:
+    """Random-looking parameters with the policy's shapes and dtypes, made without compiling its `init` or a
+    random-number generator: norm scales one, biases zero, every other leaf uniform with standard deviation
+    `std` from an integer hash of its element index, the leaf's position and `seed`. For timing and memory
+    figures at full size, where a real init costs more than the measurement (XLA compiles threefry for
+    4.4B values in about 30 s on a CPU, the hash in about 4 s); not a training initialisation. `shardings` (a
+    matching tree) places the leaves as they are made."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract_params(model, boxed=False))
+    half_width = float(std) * 3.0 ** 0.5  # uniform on [-a, a] has standard deviation a / sqrt(3)
+
+    def hashed_uniform(shape, index, seed):
+        x = jax.lax.iota(jnp.uint32, int(np.prod(shape))) * jnp.uint32(2654435761) + jnp.uint32(index * 7919 + 1) + seed
+        x = (x ^ (x >> 15)) * jnp.uint32(2246822519)
+        x = (x ^ (x >> 13)) * jnp.uint32(3266489917)
+        x = x ^ (x >> 16)
+        unit = (x >> 8).astype(jnp.float32) * (2.0 / (1 << 24)) - 1.0  # 24 bits -> [-1, 1)
+        return (half_width * unit).reshape(shape)
+
+    def make(seed):
+        out = []
+        for index, (path, leaf) in enumerate(leaves):
+            name = str(getattr(path[-1], "key", path[-1]))
+            if name == "scale":
+                out.append(jnp.ones(leaf.shape, leaf.dtype))
+            elif name == "bias":
+                out.append(jnp.zeros(leaf.shape, leaf.dtype))
+            else:
+                out.append(hashed_uniform(leaf.shape, index, seed).astype(leaf.dtype))
+        return jax.tree_util.tree_unflatten(treedef, out)
+
+    return jax.jit(make, out_shardings=shardings)(jnp.uint32(seed))
+
+
 def loss_fn(model: AnchorVLA4D, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict]:
     """Diffusion loss: t ~ U{0..T-1}, eps ~ N(0, I), MSE(model(x_t, t), target) with the optional padding mask
     and per-dimension weights, mean over the weighted elements; the x0 error is returned for logging."""

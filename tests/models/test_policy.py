@@ -205,3 +205,34 @@ def test_long_instructions_are_truncated_and_counted():
     assert prompts.truncated == 1
     assert out["attention_mask"][0].sum() == config.prompt_length
     assert (out["input_ids"][0] == config.vlm.tokens.image_pad).sum() == config.num_views * config.tokens_per_image
+
+
+def test_timing_params_have_the_init_layout_without_compiling_the_model():
+    config = tiny_config("anchor4d")
+    model, real, sample = built(config)
+    fast = P.timing_params(model, seed=1, std=0.05)
+    real_leaves, real_tree = jax.tree_util.tree_flatten_with_path(real)
+    fast_leaves, fast_tree = jax.tree_util.tree_flatten_with_path(fast)
+    assert real_tree == fast_tree
+    kernels = []
+    for (path, a), (_, b) in zip(real_leaves, fast_leaves):
+        assert a.shape == b.shape and a.dtype == b.dtype, (jax.tree_util.keystr(path), a.shape, b.shape, a.dtype, b.dtype)
+        name = path[-1].key
+        values = np.asarray(b, np.float32)
+        if name == "scale":
+            assert np.all(values == 1.0), jax.tree_util.keystr(path)
+        elif name == "bias":
+            assert np.all(values == 0.0), jax.tree_util.keystr(path)
+        elif values.size >= 1000:
+            kernels.append(values.std())
+            assert abs(values.mean()) < 0.005 and np.abs(values).max() <= 0.05 * 3 ** 0.5 * 1.01, jax.tree_util.keystr(path)
+    assert kernels and all(0.048 < s < 0.052 for s in kernels), kernels
+    assert not np.array_equal(np.asarray(P.timing_params(model, seed=2, std=0.05)["head"]["pos_embed"]),
+                              np.asarray(fast["head"]["pos_embed"])), "the seed should change the values"
+    # The same leaves placed by a given sharding tree, and the sampler runs on them.
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    placed = P.timing_params(model, seed=1, std=0.05, shardings=jax.tree_util.tree_map(lambda _: device, real))
+    assert all(x.sharding == device for x in jax.tree_util.tree_leaves(placed))
+    batch = model_batch(config, data_batch(), PromptBuilder(config))
+    actions = sample(fast, observation(batch), jax.random.PRNGKey(2))
+    assert actions.shape == (2, 5, 7) and np.all(np.isfinite(np.asarray(actions, np.float32)))
