@@ -5,6 +5,7 @@
 #   bash benchmarks/gpu_session.sh check:30 qwen:300 policy:250
 #   bash benchmarks/gpu_session.sh sim:200 eval:380
 #   bash benchmarks/gpu_session.sh train:560
+#   POLICY_VARIANTS=anchor TRAIN_BATCHES=24,16 TRAIN_ARGS=--all-sizes bash benchmarks/gpu_session.sh policy:100 train:300
 #
 # Needs the wheels that `bash ../shared/tools/device_wheels.sh` stages into .whl (carried with the call).
 set -u
@@ -23,7 +24,7 @@ for spec in "$@"; do
   case $stage in
     check) cmd=(python3 -c "import jax, flax, optax, orbax.checkpoint, transformers, torch, mujoco, grain, ml_collections, tensorflow_datasets, array_record; from mujoco import mjx; import anchorvla_jax.evaluation.cli, anchorvla_jax.training.setup; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__, 'transformers', transformers.__version__, 'torch', torch.__version__)") ;;
     qwen) cmd=(env XLA_PYTHON_CLIENT_PREALLOCATE=false python3 benchmarks/qwen_3b_gpu.py --impls "${QWEN_IMPLS:-xla}" --out "$OUT/qwen_3b.json") ;;
-    policy) cmd=(python3 benchmarks/policy_latency.py --variants anchor4d,anchor --out "$OUT/policy_latency.json") ;;
+    policy) cmd=(python3 benchmarks/policy_latency.py --variants "${POLICY_VARIANTS:-anchor4d,anchor}" --out "$OUT/policy_latency.json") ;;
     sim) cmd=(python3 -m anchorvla_jax.sim.bench --batch-sizes 1024 --image-size 224 --steps 10 --repeats 2 --modes physics,render) ;;
     eval) cmd=(python3 benchmarks/eval_full_gpu.py --out "$OUT/eval_full.json") ;;
     train)
@@ -33,7 +34,7 @@ for spec in "$@"; do
       # compile that is then skipped costs minutes.
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
       if [ "${mib:-0}" -gt 100000 ]; then batches=192,128,64; else batches=24,16,8; fi
-      cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 120)) --out "$OUT/train_step.json") ;;
+      cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 120)) ${TRAIN_ARGS:-} --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
   echo "=== $stage (limit ${limit}s) $(date -u +%H:%M:%S)"
