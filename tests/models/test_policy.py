@@ -233,6 +233,7 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     placed = P.timing_params(model, seed=1, std=0.05, shardings=jax.tree_util.tree_map(lambda _: device, real))
     assert all(x.sharding == device for x in jax.tree_util.tree_leaves(placed))
-    batch = model_batch(config, data_batch(), PromptBuilder(config))
+    # Batch 4: the shapes the overfitting test sampled at, so the compiled sampler is shared.
+    batch = model_batch(config, data_batch(4), PromptBuilder(config))
     actions = sample(fast, observation(batch), jax.random.PRNGKey(2))
-    assert actions.shape == (2, 5, 7) and np.all(np.isfinite(np.asarray(actions, np.float32)))
+    assert actions.shape == (4, 5, 7) and np.all(np.isfinite(np.asarray(actions, np.float32)))
