@@ -30,10 +30,10 @@ for spec in "$@"; do
     train)
       # Candidate batches by card memory (descending; each is compiled and skipped if it cannot fit). From
       # the CPU memory analysis (docs/benchmarks.md): 48 GiB of state + 17.7 GiB + 0.26 GiB per sample, so
-      # about 280 samples fit 139 GiB and about 35 fit 78 GiB; the first candidate leaves a margin, since a
-      # compile that is then skipped costs minutes.
+      # about 280 samples fit 139 GiB; on the H100 (2026-12-15) batch 24 compiled to 20.6 GiB of temporaries
+      # with 27.2 GiB free, so 32 or 40 may fit. A compile that is then skipped costs about 100 s.
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
-      if [ "${mib:-0}" -gt 100000 ]; then batches=192,128,64; else batches=24,16,8; fi
+      if [ "${mib:-0}" -gt 100000 ]; then batches=192,128,64; else batches=40,32,24; fi
       cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --deadline-s $((limit - 120)) ${TRAIN_ARGS:-} --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
