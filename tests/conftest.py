@@ -32,4 +32,3 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         relative = pathlib.Path(str(item.fspath)).resolve().relative_to(root)
         item.add_marker(pytest.mark.xdist_group(relative.parts[0] if len(relative.parts) > 1 else "root"))
-

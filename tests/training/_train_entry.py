@@ -101,30 +101,45 @@ def build_and_run(workdir, store, settings: dict, record=None, stall_after=None,
     return loop.run(train_setup, loop_cfg), config
 
 
+def restore_latest(train_setup, run_dir):
+    """`run_dir`'s latest checkpoint restored onto the shardings of `train_setup`'s mesh."""
+    from anchorvla_jax.training import loop
+    from anchorvla_jax.training.checkpoint import Checkpointer
+
+    abstract = loop.abstract_train_state(train_setup, loop.train_state_shardings(train_setup))
+    ckpt = Checkpointer(pathlib.Path(run_dir) / "checkpoints", async_save=False)
+    try:
+        state, _, _ = ckpt.restore(abstract)
+    finally:
+        ckpt.close()
+    return state
+
+
+def first_batch_loss(train_setup):
+    """params -> the loss on the first batch of `train_setup`'s (fresh) iterator under PRNGKey(3)."""
+    import jax
+
+    batch = train_setup.to_device(next(train_setup.batches))
+    loss = jax.jit(lambda p: train_setup.loss_fn(p, batch, jax.random.PRNGKey(3))[0])
+    return lambda params: float(loss(params))
+
+
 def restore_and_report(workdir, store, settings: dict, run_dir, report_path) -> None:
     """Restores `run_dir`'s latest checkpoint onto the shardings of this process's mesh (as `settings` set it)
-    and writes a JSON report: the step, the loss of the first batch of a fresh iterator under PRNGKey(3), each
-    parameter's partition spec and number of distinct shards, and per-parameter sums for comparison."""
+    and writes a JSON report: the step, `first_batch_loss`, each parameter's partition spec and number of
+    distinct shards, and per-parameter sums for comparison."""
     import jax
     import numpy as np
 
     import _tiny
-    from anchorvla_jax.training import loop, setup
-    from anchorvla_jax.training.checkpoint import Checkpointer
+    from anchorvla_jax.training import setup
 
-    config = _tiny.tiny_config(workdir, store, **settings)
-    ts, _ = setup.build(config)
-    shardings = loop.train_state_shardings(ts)
-    ckpt = Checkpointer(pathlib.Path(run_dir) / "checkpoints", async_save=False)
-    try:
-        state, _, _ = ckpt.restore(loop.abstract_train_state(ts, shardings))
-    finally:
-        ckpt.close()
-    batch = ts.to_device(next(ts.batches))
-    loss = float(jax.jit(lambda p: ts.loss_fn(p, batch, jax.random.PRNGKey(3))[0])(state.params))
+    ts, _ = setup.build(_tiny.tiny_config(workdir, store, **settings))
+    state = restore_latest(ts, run_dir)
     params = {name: {"spec": spec, "distinct_shards": distinct, "sum": float(np.asarray(leaf, np.float64).sum())}
               for name, leaf, spec, distinct in param_layouts(state.params)}
-    report = {"device_count": jax.device_count(), "step": int(state.step), "loss": loss, "params": params}
+    report = {"device_count": jax.device_count(), "step": int(state.step), "loss": first_batch_loss(ts)(state.params),
+              "params": params}
     pathlib.Path(report_path).write_text(json.dumps(report))
 
 

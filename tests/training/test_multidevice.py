@@ -57,20 +57,12 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     import jax
 
     import _tiny
-    from anchorvla_jax.training import loop, setup
-    from anchorvla_jax.training.checkpoint import Checkpointer
+    from anchorvla_jax.training import setup
 
-    config = _tiny.tiny_config(str(tmp_root / "multidevice_restore"), store_dir)
-    ts, _ = setup.build(config)
-    shardings = loop.train_state_shardings(ts)
-    abstract = loop.abstract_train_state(ts, shardings)
+    ts, _ = setup.build(_tiny.tiny_config(str(tmp_root / "multidevice_restore"), store_dir))
     states = {}
     for name, workdir in (("eight", multidevice_run["workdir"]), ("one", single)):
-        ckpt = Checkpointer(workdir / "checkpoints", async_save=False)
-        try:
-            states[name], _, _ = ckpt.restore(abstract)
-        finally:
-            ckpt.close()
+        states[name] = _train_entry.restore_latest(ts, workdir)
         assert int(states[name].step) == MULTIDEVICE_STEPS
         assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(states[name].params))
     flat8, flat1 = _tiny.flat(states["eight"].params), _tiny.flat(states["one"].params)
@@ -79,9 +71,8 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     # Adam normalises each gradient, so where a gradient is near zero the two runs' last-bit differences can
     # move a parameter by a fraction of the learning rate (1e-3) per step: bounded by half a step's size.
     assert worst < 5e-4, worst
-    batch = ts.to_device(next(ts.batches))
-    loss = jax.jit(lambda p: ts.loss_fn(p, batch, jax.random.PRNGKey(3))[0])
-    loss8, loss1 = float(loss(states["eight"].params)), float(loss(states["one"].params))
+    loss = _train_entry.first_batch_loss(ts)
+    loss8, loss1 = loss(states["eight"].params), loss(states["one"].params)
     assert np.isfinite(loss1) and abs(loss8 - loss1) <= 1e-5 * max(1.0, abs(loss1)), (loss8, loss1)
 
     # And the one-device checkpoint on eight devices: sharded over fsdp, the same values, the same loss.
