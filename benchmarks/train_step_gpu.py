@@ -198,7 +198,7 @@ def main(argv=None):
         if args.compile_only:
             abstract = loop.abstract_train_state(ts, shardings)
             t0 = time.perf_counter()
-            with ts.mesh:
+            with jax.set_mesh(ts.mesh):
                 compiled = loop.jit_train_step(ts, 1, shardings).lower(abstract, ts.to_device(host)).compile()
             run = {"batch_size": batch_size, "compile_s": time.perf_counter() - t0, **compiled_bytes(compiled)}
             print(f"batch {batch_size}: {json.dumps(run)}", flush=True)
@@ -206,7 +206,7 @@ def main(argv=None):
             continue
         if state is None:  # the state does not depend on the batch size: made once, donated through
             t0 = time.perf_counter()
-            with ts.mesh:
+            with jax.set_mesh(ts.mesh):
                 state = jax.jit(loop.fresh_state_fn(ts), out_shardings=shardings)(jax.random.PRNGKey(0))
             jax.block_until_ready(state)
             results["init_s"] = time.perf_counter() - t0
@@ -219,7 +219,7 @@ def main(argv=None):
         run = {"batch_size": batch_size}
         try:
             t0 = time.perf_counter()
-            with ts.mesh:
+            with jax.set_mesh(ts.mesh):
                 compiled = step_fn.lower(state, batch).compile()
             run["compile_s"] = time.perf_counter() - t0
             run.update(compiled_bytes(compiled))
@@ -234,7 +234,7 @@ def main(argv=None):
                 results["runs"].append(run)
                 print(f"batch {batch_size}: skipped ({need / GIB:.1f} GiB needed)", flush=True)
                 continue
-            with ts.mesh:
+            with jax.set_mesh(ts.mesh):
                 for _ in range(2):
                     state, metrics = compiled(state, batch)
                 jax.block_until_ready(state)

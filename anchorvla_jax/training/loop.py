@@ -164,7 +164,7 @@ def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
         setup.batches.set_state(data_state)
         log.info("resumed from %s at step %d", checkpointer.directory, int(state.step))
     else:
-        with mesh:
+        with jax.set_mesh(mesh):
             state = jax.jit(fresh_state, out_shardings=state_shardings)(jax.random.PRNGKey(cfg.seed))
         if setup.post_init is not None:
             params = setup.post_init(state.params)
@@ -190,7 +190,7 @@ def run(setup: TrainSetup, cfg: LoopConfig) -> dict:
                desc="train", dynamic_ncols=True)
     window_start, window_steps = time.perf_counter(), 0
     try:
-        with _StopFlag() as stop, mesh:
+        with _StopFlag() as stop, jax.set_mesh(mesh):
             while int(state.step) < cfg.total_steps:
                 host_batch = next(setup.batches)
                 batch = setup.to_device(host_batch)
