@@ -1,10 +1,12 @@
 """Latency of one full-size policy call: batch 1, two 224x224 images, 10 DDIM steps, bf16, random weights.
 
     PYTHONPATH=. python benchmarks/policy_latency.py [--variants anchor4d,anchor4d:unscanned,anchor] [--breakdown]
-        [--iters 30] [--out f.json]
+        [--cached] [--iters 30] [--out f.json]
 
 The call is `sample_actions` jitted end to end (ViT, decoder, spatial encoder, fusion, the scanned DDIM
-loop over the head). Reported: the median and p90 over `iters` calls after warm-up.
+loop over the head). Reported: the median and p90 over `iters` calls after warm-up. `--cached` also times the
+call that every step of an episode after its first makes in `eval.py`: the anchor's ViT embeddings and the
+decoder's pass up to the anchor come from the first step (`PolicyRuntime`'s caches).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def time_variant(spec: str, args) -> dict:
     obs = {**PromptBuilder(policy)(["put the spoon on the towel"]), "images": images, "state": np.zeros((1, 7), np.float32)}
     obs = jax.device_put(obs)
     steps = len(diffusion.inference_timesteps(policy.diffusion, None))
-    med, p90, times, compile_s = _time_call(model, params, obs, None, args.iters)
+    med, p90, times, compile_s = _time_call(jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r)), params, obs, args.iters)
     n_params = P.layers.count_params(params)
     print(f"{spec}: {n_params / 1e9:.3f}B params, median {med:.1f} ms, p90 {p90:.1f} ms (compile {compile_s:.0f}s)", flush=True)
     result = {"median_ms": med, "p90_ms": p90, "min_ms": float(np.min(times)), "compile_s": compile_s, "init_s": init_s,
@@ -55,16 +57,33 @@ def time_variant(spec: str, args) -> dict:
     if args.breakdown and steps > 1:
         # One DDIM step against `steps`: the slope is the cost of one head pass, the rest is the conditioning
         # (ViT, decoder, SE, fusion) that runs once per call.
-        med1, _, _, _ = _time_call(model, params, obs, 1, args.iters)
+        one_step = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, num_inference_steps=1))
+        med1, _, _, _ = _time_call(one_step, params, obs, args.iters)
         per_step = (med - med1) / (steps - 1)
         result.update(one_step_median_ms=med1, per_ddim_step_ms=per_step, conditioning_ms=med1 - per_step)
         print(f"{spec}: 1 step {med1:.1f} ms -> {per_step:.2f} ms per DDIM step, conditioning {med1 - per_step:.1f} ms",
               flush=True)
+    if args.cached and policy.variant != "vanilla":
+        prompt_prefix = PromptBuilder(policy).anchor_prefix_length
+        anchors = policy.num_anchor_images
+        anchor_embeds = jax.jit(lambda p, x: model.apply({"params": p}, x, method=P.AnchorVLA4D.encode_images))(
+            params, obs["images"][:, :anchors])
+        prefix = jax.jit(lambda p, i, e: P.anchor_prefix_cache(model, p, i, e, prompt_prefix))(params, obs["input_ids"], anchor_embeds)
+
+        def cached_call(p, o, r):
+            current = model.apply({"params": p}, o["images"][:, anchors:], method=P.AnchorVLA4D.encode_images)
+            embeds = jax.numpy.concatenate([anchor_embeds.astype(current.dtype), current], axis=1)
+            return P.sample_actions(model, p, o, r, image_embeds=embeds, prefix=prefix)
+
+        medc, p90c, _, compile_c = _time_call(jax.jit(cached_call), params, obs, args.iters)
+        result.update(cached_median_ms=medc, cached_p90_ms=p90c, cached_compile_s=compile_c, prefix_tokens=prompt_prefix,
+                      prompt_tokens=int(obs["attention_mask"].sum()))
+        print(f"{spec}: with the anchor's embeddings and decoder prefix cached ({prompt_prefix} of "
+              f"{int(obs['attention_mask'].sum())} prompt tokens): median {medc:.1f} ms, p90 {p90c:.1f} ms", flush=True)
     return result
 
 
-def _time_call(model, params, obs, num_inference_steps, iters):
-    act = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r, num_inference_steps=num_inference_steps))
+def _time_call(act, params, obs, iters):
     t0 = time.perf_counter()
     jax.block_until_ready(act(params, obs, jax.random.PRNGKey(0)))
     compile_s = time.perf_counter() - t0
@@ -88,6 +107,8 @@ def main():
                         help="initialise through the model's own init (compiles the forward pass; slow at full size)")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time one DDIM step, which splits the call into conditioning and per-step head cost")
+    parser.add_argument("--cached", action="store_true",
+                        help="also time the call with the anchor's ViT embeddings and decoder prefix cached (eval steps after the first)")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
     args = parser.parse_args()
     results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__}

@@ -12,8 +12,9 @@ gripper -1 closed / +1 open].
 jitted call per control step: resize (training's exact filter, on the host when the camera size differs
 from the model's), anchor bookkeeping (first frame, optionally refreshed when the scene drifts; or past
 frames for the `previous_3` / `stride_20` formats), the ViT on the current view only (the anchor's
-embeddings are cached in the memory at the first step where the format allows), the spatial encoder,
-decoder, fusion and the whole DDIM loop, un-normalisation, rpy -> axis-angle, gripper 2 (open > 0.5) - 1,
+embeddings are cached in the memory at the first step where the format allows, and so are the decoder's
+keys, values and hidden states of the prompt up to the anchor: later calls decode only the current image
+and the instruction), the spatial encoder, decoder, fusion and the whole DDIM loop, un-normalisation, rpy -> axis-angle, gripper 2 (open > 0.5) - 1,
 the first k actions, optional temporal ensembling. Every env carries its own rng key, so an env's actions
 do not depend on the batch it is in.
 """
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anchorvla_jax.models import layers
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models.policy_inputs import PromptBuilder
 from anchorvla_jax.sim import controller
@@ -53,6 +55,9 @@ class RuntimeOptions:
     num_inference_steps: int | None = None  # None: the config's
     dataset_name: str | None = None  # which dataset's statistics un-normalise the actions
     cache_anchor_embeddings: bool = True
+    # The decoder's pass over the prompt up to the anchor (about half the prompt), once per anchor; needs the
+    # cached embeddings, and a policy whose spatial tokens do not change the decoder's inputs.
+    cache_anchor_prefix: bool = True
 
     def __post_init__(self):
         if self.execute_steps < 1:
@@ -264,6 +269,9 @@ class PolicyRuntime(LatencyMixin):
         self.history_length = 0 if self.past_offsets is None else max(self.past_offsets)
         # Anchor embeddings can be cached when the anchor is one fixed (or refreshed) frame.
         self.caches_anchor = (c.variant != "vanilla" and self.past_offsets is None and options.cache_anchor_embeddings)
+        self.caches_prefix = (self.caches_anchor and options.cache_anchor_prefix
+                              and c.injection != "decoder_cross_attention")
+        self.prefix_length = self.prompts.anchor_prefix_length
         if options.anchor_refresh_threshold is not None and (c.variant == "vanilla" or self.past_offsets is not None):
             raise ValueError("anchor refresh applies to the first-frame anchor (variant anchor/anchor4d, "
                              f"anchor_format first_frame); this policy is {c.variant}/{c.anchor_format}")
@@ -322,6 +330,12 @@ class PolicyRuntime(LatencyMixin):
                 memory["history"] = jnp.zeros((b, self.history_length, size, size, 3), jnp.uint8)
         if self.caches_anchor:
             memory["anchor_embeds"] = jnp.zeros((b, 1, c.tokens_per_image, c.vlm.text.hidden_size), jnp.float32)
+        if self.caches_prefix:
+            t = c.vlm.text
+            kv = jnp.zeros((b, t.num_hidden_layers, self.prefix_length, t.num_key_value_heads, t.head_dim),
+                           layers.as_dtype(c.vlm.dtype))
+            memory["anchor_prefix"] = {"hidden": jnp.zeros((b, self.prefix_length, t.hidden_size), jnp.float32),
+                                       "key": kv, "value": kv}
         if self.options.temporal_ensemble:
             h = c.head.horizon
             memory["ensemble"] = jnp.zeros((b, h, h, c.head.action_dim), jnp.float32)
@@ -378,6 +392,9 @@ class PolicyRuntime(LatencyMixin):
                                       memory["anchor_embeds"])
             new["anchor_embeds"] = anchor_embeds
             image_embeds = jnp.concatenate([anchor_embeds.astype(current_embeds.dtype), current_embeds], axis=1)
+        prefix = None
+        if self.caches_prefix:
+            new["anchor_prefix"] = prefix = self._anchor_prefix(params, memory, anchor_embeds, took)
         keys = jax.vmap(jax.random.split)(memory["rng"])
         new["rng"], sample_keys = keys[:, 0], keys[:, 1]
         observation = {
@@ -385,7 +402,7 @@ class PolicyRuntime(LatencyMixin):
             "state": normalize(state.astype(jnp.float32), self.state_stats, self.state_mode),
         }
         chunk = P.sample_actions(self.model, params, observation, None, o.num_inference_steps,
-                                 image_embeds=image_embeds, per_sample_rngs=sample_keys)
+                                 image_embeds=image_embeds, per_sample_rngs=sample_keys, prefix=prefix)
         chunk = unnormalize(chunk.astype(jnp.float32), self.action_stats, self.action_mode, self.action_mask)
         if o.temporal_ensemble:
             h = c.head.horizon
@@ -405,6 +422,18 @@ class PolicyRuntime(LatencyMixin):
         new["step"] = memory["step"] + 1
         new["calls"] = memory["calls"] + 1
         return bridge_to_env_action(executed), new, chunk
+
+    def _anchor_prefix(self, params, memory, anchor_embeds, took):
+        """The cached prefix, recomputed (for every env, kept where an env took no new anchor) only on calls
+        where some env took a new anchor: the first call of an episode, or a refresh."""
+        old = memory["anchor_prefix"]
+
+        def recompute():
+            fresh = P.anchor_prefix_cache(self.model, params, memory["input_ids"], anchor_embeds, self.prefix_length)
+            return jax.tree_util.tree_map(
+                lambda f, o: jnp.where(took.reshape((-1,) + (1,) * (o.ndim - 1)), f.astype(o.dtype), o), fresh, old)
+
+        return jax.lax.cond(jnp.any(took), recompute, lambda: old)
 
     def _observe_core(self, images, memory):
         memory = self._record_frame(images.astype(jnp.uint8), memory)
@@ -437,6 +466,7 @@ class PolicyRuntime(LatencyMixin):
             "execute_steps": self.options.execute_steps, "temporal_ensemble": self.options.temporal_ensemble,
             "anchor_refresh_threshold": self.options.anchor_refresh_threshold,
             "anchor_embeddings_cached": self.caches_anchor,
+            "anchor_prefix_cached": self.caches_prefix,
         }
 
 

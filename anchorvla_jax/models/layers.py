@@ -204,13 +204,19 @@ def _scan_adaptor(block_cls: type[nn.Module]) -> type[nn.Module]:
     return Scanned
 
 
+# Collections that blocks may `sow` into (only when the caller makes them mutable); a scanned stack gives
+# each sown value a leading layer axis, as an unscanned one gives it a `layers_<i>` entry.
+STACKED_COLLECTIONS = ("intermediates", "kv_cache")
+
+
 class BlockStack(nn.Module):
     """`num_layers` copies of `block_cls(**block_kwargs)` applied in sequence.
 
     With `options.scan` the parameters are stacked on a leading `layers` axis under `<name>/...`;
     otherwise each block lives under `<name>/layers_<i>`. Extra positional arguments are the same for
     every layer, except those listed in `per_layer_args` (indices into `args`), whose leading axis is
-    the layer index (for example a per-layer flag choosing full or windowed attention).
+    the layer index (for example a per-layer flag choosing full or windowed attention); such an argument
+    may be any pytree of arrays, or None.
 
     With `collect_outputs` each block returns `(x, y)` instead of `x`, and the stack returns
     `(x, ys)` where every leaf of `ys` gains a leading layer axis (for intermediate features).
@@ -235,7 +241,7 @@ class BlockStack(nn.Module):
             in_axes = tuple(0 if i in self.per_layer_args else nn.broadcast for i in range(len(args)))
             scanned = nn.scan(
                 cls,
-                variable_axes={"params": 0},
+                variable_axes={"params": 0, **{col: 0 for col in STACKED_COLLECTIONS}},
                 split_rngs={"params": True},
                 in_axes=in_axes,
                 length=self.num_layers,
@@ -245,7 +251,8 @@ class BlockStack(nn.Module):
             return (x, ys) if self.collect_outputs else x
         ys = []
         for i in range(self.num_layers):
-            layer_args = tuple(a[i] if j in self.per_layer_args else a for j, a in enumerate(args))
+            layer_args = tuple(jax.tree_util.tree_map(lambda leaf: leaf[i], a) if j in self.per_layer_args else a
+                               for j, a in enumerate(args))
             out = cls(**self.block_kwargs, name=f"layers_{i}")(x, *layer_args)
             if self.collect_outputs:
                 x, y = out

@@ -32,6 +32,7 @@ from anchorvla_jax.models import qwen2_5_vl as qwen
 from anchorvla_jax.models.action_head import ScaleDP, ScaleDPConfig
 from anchorvla_jax.models.fusion import ConditionAdapter, FusionConfig
 from anchorvla_jax.models.qwen2_5_vl.processing import pixel_values_from_uint8
+from anchorvla_jax.models.qwen2_5_vl.text import KV_CACHE, collect_kv
 from anchorvla_jax.models.spatial_encoder import SpatialEncoder, SpatialEncoderConfig
 
 VARIANTS = ("vanilla", "anchor", "anchor4d")
@@ -185,11 +186,13 @@ class AnchorVLA4D(nn.Module):
         state: jax.Array | None,
         image_embeds: jax.Array | None = None,
         use_spatial_encoder: bool = True,
+        prefix: dict | None = None,
     ) -> tuple[jax.Array, jax.Array | None, jax.Array | None]:
         """(cond (B, head width), head context tokens or None, their mask or None).
 
         `image_embeds` (B, V, tokens, D) from `encode_images` replaces the ViT pass (the runtime caches the
-        anchor's part).
+        anchor's part). `prefix` (from `anchor_prefix_cache`) holds the decoder's keys, values and hidden
+        states of the prompt up to the last anchor image: the decoder then runs on the rest of the prompt only.
         """
         c = self.config
         batch = input_ids.shape[0]
@@ -204,7 +207,16 @@ class AnchorVLA4D(nn.Module):
             spatial = self.spatial_encoder(pix.reshape(batch, c.num_views, c.patches_per_image, -1))
             if c.injection == "decoder_cross_attention":
                 embeds = self.decoder_cross_attention(embeds, spatial.astype(embeds.dtype))
-        hidden = self.vlm.decode(embeds, rope, mask)
+        if prefix is None:
+            hidden = self.vlm.decode(embeds, rope, mask)
+        else:
+            if c.injection == "decoder_cross_attention":
+                raise ValueError("a cached prefix cannot be used when the spatial tokens change the decoder's inputs "
+                                 "(injection 'decoder_cross_attention')")
+            p = prefix["hidden"].shape[1]
+            past = (jnp.swapaxes(prefix["key"], 0, 1), jnp.swapaxes(prefix["value"], 0, 1))
+            rest = self.vlm.decode(embeds[:, p:], (rope[0][:, p:], rope[1][:, p:]), mask[:, p:], past_kv=past)
+            hidden = jnp.concatenate([prefix["hidden"].astype(rest.dtype), rest], axis=1)
         tokens, token_mask = hidden, mask.astype(bool)
         context = context_mask = None
         if spatial is not None and c.injection == "concat":
@@ -214,6 +226,18 @@ class AnchorVLA4D(nn.Module):
             context, context_mask = spatial, None
         cond = self.adapter(tokens, token_mask, state if c.fusion.use_state else None)
         return cond, context, context_mask
+
+    def prefix_hidden(self, input_ids: jax.Array, anchor_embeds: jax.Array, prefix_length: int) -> jax.Array:
+        """Decoder hidden states (B, prefix_length, D) of the prompt's first `prefix_length` tokens (system
+        prompt through the last anchor image, `PromptBuilder.anchor_prefix_length`), from the anchors' ViT
+        embeddings (B, anchors, tokens, D). Causal attention makes them, and their keys and values, the same
+        as in the whole prompt's pass, so they can be computed once per anchor."""
+        c = self.config
+        batch = input_ids.shape[0]
+        grid = np.tile(c.image_grid_thw[: c.num_anchor_images], (batch, 1))
+        flat = anchor_embeds.reshape(-1, anchor_embeds.shape[-1])
+        embeds, rope, mask = self.vlm.prepare_inputs(input_ids[:, :prefix_length], None, None, grid, image_embeds=flat)
+        return self.vlm.decode(embeds, rope, mask)
 
     # ------------------------------------------------------------------ head
     def predict(self, noisy_actions, timesteps, cond, context=None, context_mask=None):
@@ -340,6 +364,19 @@ def loss_fn(model: AnchorVLA4D, params: Any, batch: dict, rng: jax.Array) -> tup
     return loss, {"x0_error": x0_error}
 
 
+def anchor_prefix_cache(model: AnchorVLA4D, params: Any, input_ids: jax.Array, anchor_embeds: jax.Array,
+                        prefix_length: int) -> dict:
+    """What `condition(prefix=...)` reuses across an episode's calls: the decoder's hidden states
+    (B, prefix_length, D) and per-layer keys and values (B, layers, prefix_length, kv heads, head_dim) of the
+    prompt up to the last anchor image. Everything batch-first, so it can live in a per-env memory."""
+    def run(module: AnchorVLA4D):
+        return module.prefix_hidden(input_ids, anchor_embeds, prefix_length)
+
+    hidden, sown = nn.apply(run, model, mutable=[KV_CACHE])({"params": params})
+    key, value = collect_kv(sown[KV_CACHE]["vlm"]["language_model"], model.config.vlm.text.num_hidden_layers)
+    return {"hidden": hidden, "key": jnp.swapaxes(key, 0, 1), "value": jnp.swapaxes(value, 0, 1)}
+
+
 def sample_actions(
     model: AnchorVLA4D,
     params: Any,
@@ -348,11 +385,13 @@ def sample_actions(
     num_inference_steps: int | None = None,
     image_embeds: jax.Array | None = None,
     per_sample_rngs: jax.Array | None = None,
+    prefix: dict | None = None,
 ) -> jax.Array:
     """Denoised action chunks (B, horizon, action_dim) in normalised units, all inside one jit-able call.
 
     The VLM, SE and fusion run once; only the head runs inside the scanned DDIM/DDPM loop.
-    `per_sample_rngs` (B keys) makes each sample's noise independent of the batch it is in.
+    `per_sample_rngs` (B keys) makes each sample's noise independent of the batch it is in; `image_embeds`
+    and `prefix` (`anchor_prefix_cache`) are what a runtime cached of the anchor.
     """
     c = model.config
     use_se = c.spatial_encoder_at_inference
@@ -360,7 +399,7 @@ def sample_actions(
     def conditioning(module: AnchorVLA4D):
         return module.condition(
             observation["input_ids"], observation["attention_mask"], observation["images"], observation.get("state"),
-            image_embeds=image_embeds, use_spatial_encoder=use_se,
+            image_embeds=image_embeds, use_spatial_encoder=use_se, prefix=prefix,
         )
 
     variables = {"params": params}

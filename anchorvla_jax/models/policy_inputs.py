@@ -38,6 +38,9 @@ class PromptBuilder:
                 f"{config.num_views} images take {len(self._prefix) + len(self._suffix)} tokens"
             )
         self._room = room
+        # The system prompt through the last anchor image's vision-end token: the same for every instruction.
+        ends = [i for i, t in enumerate(self._prefix) if t == config.vlm.tokens.vision_end]
+        self.anchor_prefix_length = ends[config.num_anchor_images - 1] + 1 if config.num_anchor_images else 0
 
     def ids(self, instruction: str) -> list[int]:
         cached = self._cache.get(instruction)

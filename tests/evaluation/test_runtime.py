@@ -70,17 +70,28 @@ def test_same_actions_for_one_env_or_96(runtime):
     np.testing.assert_array_equal(np.asarray(mem1["anchor"][0]), np.asarray(mem96["anchor"][0]))
 
 
-def test_cached_anchor_embeddings_equal_the_full_vit_pass(runtime, tiny_checkpoint):
+def test_cached_anchor_embeddings_and_prefix_equal_the_full_pass(runtime, tiny_checkpoint):
+    """The default runtime caches the anchor's ViT embeddings and the decoder's pass up to the anchor; over
+    three calls it gives the chunks of a runtime that caches only the embeddings and of one that caches
+    nothing."""
+    embeddings_only = rt.PolicyRuntime.from_checkpoint(tiny_checkpoint, rt.RuntimeOptions(cache_anchor_prefix=False))
     uncached = rt.PolicyRuntime.from_checkpoint(tiny_checkpoint, rt.RuntimeOptions(cache_anchor_embeddings=False))
-    assert runtime.caches_anchor and not uncached.caches_anchor
+    assert runtime.caches_anchor and runtime.caches_prefix and runtime.describe()["anchor_prefix_cached"]
+    assert embeddings_only.caches_anchor and not embeddings_only.caches_prefix
+    assert not uncached.caches_anchor and not uncached.caches_prefix
     tasks = np.array([0, 3])
-    mem_a = runtime.initial_memory(tasks, _keys(2, 5))
-    mem_b = uncached.initial_memory(tasks, _keys(2, 5))
-    for call in range(2):
+    runtimes = (runtime, embeddings_only, uncached)
+    memories = [r.initial_memory(tasks, _keys(2, 5)) for r in runtimes]
+    for call in range(3):
         obs = _observation(2, seed=20 + call)
-        _, mem_a, chunk_a = runtime.act_with_chunk(obs, mem_a)
-        _, mem_b, chunk_b = uncached.act_with_chunk(obs, mem_b)
-        np.testing.assert_allclose(np.asarray(chunk_a), np.asarray(chunk_b), rtol=1e-4, atol=1e-5)
+        chunks = []
+        for i, r in enumerate(runtimes):
+            _, memories[i], chunk = r.act_with_chunk(obs, memories[i])
+            chunks.append(np.asarray(chunk))
+        np.testing.assert_allclose(chunks[0], chunks[2], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(chunks[1], chunks[2], rtol=1e-4, atol=1e-5)
+    # The prefix was taken at the first call and kept: its hidden states are not the zeros it started from.
+    assert float(jnp.abs(memories[0]["anchor_prefix"]["hidden"]).max()) > 0.1
 
 
 def test_anchor_is_the_first_frame_unless_refreshed(tiny_checkpoint):
@@ -90,13 +101,23 @@ def test_anchor_is_the_first_frame_unless_refreshed(tiny_checkpoint):
     first = _observation(2, seed=1)
     later = _observation(2, seed=2)  # independent uniform images differ by ~85 on average
     later["image"][1] = np.clip(first["image"][1].astype(int) + 5, 0, 255).astype(np.uint8)  # drift 5 < 40
+    # The same refreshes without any cache: the cached embeddings and prefix follow the refreshed anchor.
+    uncached = rt.PolicyRuntime.from_checkpoint(
+        tiny_checkpoint, rt.RuntimeOptions(anchor_refresh_threshold=40.0, cache_anchor_embeddings=False))
     mem = refresh.initial_memory(np.array([0, 1]), _keys(2, 0))
-    _, mem = refresh.act(first, mem)
-    np.testing.assert_array_equal(np.asarray(mem["anchor"][:, 0]), first["image"])
-    _, mem = refresh.act(later, mem)
-    np.testing.assert_array_equal(np.asarray(mem["anchor"][0, 0]), later["image"][0])
-    np.testing.assert_array_equal(np.asarray(mem["anchor"][1, 0]), first["image"][1])
-    np.testing.assert_array_equal(np.asarray(mem["anchor_refreshes"]), [1, 0])
+    mem_uncached = uncached.initial_memory(np.array([0, 1]), _keys(2, 0))
+    for obs in (first, later, first):
+        _, mem_uncached, chunk_uncached = uncached.act_with_chunk(obs, mem_uncached)
+        _, mem, chunk = refresh.act_with_chunk(obs, mem)
+        np.testing.assert_allclose(np.asarray(chunk), np.asarray(chunk_uncached), rtol=1e-4, atol=1e-5)
+        if obs is first and int(mem["step"][0]) == 1:
+            np.testing.assert_array_equal(np.asarray(mem["anchor"][:, 0]), first["image"])
+        if obs is later:
+            np.testing.assert_array_equal(np.asarray(mem["anchor"][0, 0]), later["image"][0])
+            np.testing.assert_array_equal(np.asarray(mem["anchor"][1, 0]), first["image"][1])
+            np.testing.assert_array_equal(np.asarray(mem["anchor_refreshes"]), [1, 0])
+    # The third call's frame is far from env 0's new anchor again: a second refresh there.
+    np.testing.assert_array_equal(np.asarray(mem["anchor_refreshes"]), [2, 0])
 
 
 def test_execute_k_actions_and_temporal_ensembling(tiny_checkpoint):

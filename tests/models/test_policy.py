@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from anchorvla_jax.models import layers
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models import qwen2_5_vl as qwen
 from anchorvla_jax.models.action_head import ScaleDPConfig
@@ -245,3 +246,34 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
     assert trees_equal(P.benchmark_params(model, seed=3), P.timing_params(model, seed=3))
     assert trees_equal(P.benchmark_params(model, seed=0, flax_init=True),
                       jax.tree_util.tree_map(np.asarray, nn.meta.unbox(P.init_params(model, jax.random.PRNGKey(0)))))
+
+
+@pytest.mark.parametrize("scan", [False, True], ids=["layers_unscanned", "layers_scanned"])
+def test_cached_anchor_prefix_gives_the_whole_prompt_pass(scan):
+    """Decoding only the prompt after the anchor, on the cached keys, values and hidden states of the part up to
+    it, gives the whole pass's condition (two instructions of different lengths: different right padding)."""
+    vlm = qwen.Config.preset("tiny").replace(text_stack=layers.StackOptions(scan=scan, remat="full"))
+    config = tiny_config("anchor4d", vlm=vlm)
+    model, params, _ = built(config)
+    prompts = PromptBuilder(config)
+    batch = observation(model_batch(config, data_batch(), prompts))
+    ids, p, tokens = np.asarray(batch["input_ids"]), prompts.anchor_prefix_length, config.vlm.tokens
+    assert (ids[:, p - 1] == tokens.vision_end).all() and (ids[:, :p] == tokens.image_pad).sum(1).tolist() == [4, 4]
+    assert len(set(np.asarray(batch["attention_mask"]).sum(1).tolist())) == 2
+    variables = {"params": params}
+    embeds = model.apply(variables, batch["images"], method=P.AnchorVLA4D.encode_images)
+    prefix = jax.jit(P.anchor_prefix_cache, static_argnums=(0, 4))(model, params, ids, embeds[:, :1], p)
+    text = config.vlm.text
+    assert prefix["key"].shape == (2, text.num_hidden_layers, p, text.num_key_value_heads, text.head_dim)
+    assert prefix["hidden"].shape == (2, p, text.hidden_size)
+
+    def condition(prefix):
+        cond, _, _ = model.apply(variables, batch["input_ids"], batch["attention_mask"], batch["images"], batch["state"],
+                                 image_embeds=embeds, prefix=prefix, method=P.AnchorVLA4D.condition)
+        return np.asarray(cond)
+
+    whole, cached = condition(None), condition(prefix)
+    np.testing.assert_allclose(cached, whole, rtol=1e-5, atol=1e-5)
+    # The cache is what the call reads: other values, or other hidden states, give another condition.
+    assert np.abs(condition({**prefix, "value": prefix["value"] + 1.0}) - whole).max() > 1e-3
+    assert np.abs(condition({**prefix, "hidden": prefix["hidden"] + 1.0}) - whole).max() > 1e-3

@@ -76,8 +76,10 @@ class Qwen2_5_VLModel(nn.Module):
         rope = mrope_cos_sin(position_ids, c.text.head_dim, c.text.rope_theta, c.text.mrope_section)
         return embeds, rope, attention_mask
 
-    def decode(self, inputs_embeds: jax.Array, rope: tuple[jax.Array, jax.Array], attention_mask: jax.Array) -> jax.Array:
-        return self.language_model(inputs_embeds, rope[0], rope[1], attention_mask)
+    def decode(self, inputs_embeds: jax.Array, rope: tuple[jax.Array, jax.Array], attention_mask: jax.Array,
+               past_kv: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+        """`past_kv`: a cached prefix's keys and values (`text.collect_kv`), which these tokens follow."""
+        return self.language_model(inputs_embeds, rope[0], rope[1], attention_mask, past_kv)
 
     def __call__(
         self,

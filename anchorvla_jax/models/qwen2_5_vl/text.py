@@ -12,6 +12,9 @@ from anchorvla_jax.models import layers
 from anchorvla_jax.models.qwen2_5_vl.config import TextConfig
 from anchorvla_jax.models.qwen2_5_vl.rope import apply_rotary
 
+# The collection the decoder layers sow their keys and values into when a caller makes it mutable.
+KV_CACHE = "kv_cache"
+
 
 class Embedding(nn.Module):
     num_embeddings: int
@@ -38,7 +41,10 @@ class DecoderLayer(nn.Module):
     param_dtype: layers.Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x, cos, sin, mask, kv_lengths):
+    def __call__(self, x, cos, sin, mask, kv_lengths, past_kv=None):
+        """`past_kv` (keys, values), each (batch, past, kv heads, head_dim), come before this call's tokens:
+        a cached prefix. With the "kv_cache" collection mutable, this call's keys (after M-RoPE) and values
+        are sown there, which is how a prefix is cached."""
         c = self.config
         batch, length, _ = x.shape
         norm = functools.partial(layers.RMSNorm, eps=c.rms_norm_eps, dtype=self.dtype, param_dtype=self.param_dtype)
@@ -50,9 +56,16 @@ class DecoderLayer(nn.Module):
         q = apply_rotary(q.reshape(batch, length, c.num_attention_heads, c.head_dim), cos, sin)
         k = apply_rotary(k.reshape(batch, length, c.num_key_value_heads, c.head_dim), cos, sin)
         v = v.reshape(batch, length, c.num_key_value_heads, c.head_dim)
+        if self.is_mutable_collection(KV_CACHE) and not self.is_initializing():
+            self.sow(KV_CACHE, "key", k)
+            self.sow(KV_CACHE, "value", v)
         impl = self.attention_impl
         if impl == "auto":
             impl = "cudnn" if jax.default_backend() == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16) else "xla"
+        if past_kv is not None:
+            k = jnp.concatenate([past_kv[0].astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([past_kv[1].astype(v.dtype), v], axis=1)
+            impl = "xla"  # queries after a prefix need the explicit mask; cuDNN's causal flag aligns them to key 0
         if impl == "cudnn":
             # Causal plus key lengths is exact for right padding (the padded keys come after every
             # valid query); cuDNN's fused kernel takes it without a dense mask.
@@ -83,21 +96,39 @@ class TextDecoder(nn.Module):
             {"config": c, "attention_impl": self.attention_impl, "dtype": self.dtype, "param_dtype": self.param_dtype},
             c.num_hidden_layers,
             self.stack,
+            per_layer_args=(4,),  # past_kv: (keys, values) with a leading layer axis, or None
         )
         self.norm = layers.RMSNorm(eps=c.rms_norm_eps, dtype=self.dtype, param_dtype=self.param_dtype)
 
     def embed(self, input_ids: jax.Array) -> jax.Array:
         return self.embed_tokens(input_ids)
 
-    def __call__(self, inputs_embeds: jax.Array, cos: jax.Array, sin: jax.Array, attention_mask: jax.Array) -> jax.Array:
+    def __call__(self, inputs_embeds: jax.Array, cos: jax.Array, sin: jax.Array, attention_mask: jax.Array,
+                 past_kv: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+        """`past_kv`: the keys and values of a prefix that precedes these tokens, each
+        (layers, batch, prefix, kv heads, head_dim) as `collect_kv` returns them; the prefix has no padding."""
         batch, length, _ = inputs_embeds.shape
+        past = 0 if past_kv is None else past_kv[0].shape[2]
         key_valid = attention_mask.astype(bool)
-        causal = jnp.tril(jnp.ones((length, length), bool))
-        mask = causal[None, None] & key_valid[:, None, None, :]
+        if past:
+            key_valid = jnp.concatenate([jnp.ones((batch, past), bool), key_valid], axis=1)
+        query_position = past + jnp.arange(length)[:, None]
+        key_position = jnp.arange(past + length)[None, :]
+        mask = (key_position <= query_position)[None, None] & key_valid[:, None, None, :]
         # A fully padded query row would have no key; let it see itself so softmax stays finite.
-        mask = mask | jnp.eye(length, dtype=bool)[None, None]
+        mask = mask | (key_position == query_position)[None, None]
         kv_lengths = key_valid.sum(axis=-1).astype(jnp.int32)
         # The residual stream stays in float32 (matmuls run in the compute dtype): it costs little and
         # keeps 36 layers of bf16 rounding out of the sum.
-        x = self.layers(inputs_embeds.astype(jnp.float32), cos, sin, mask, kv_lengths)
+        x = self.layers(inputs_embeds.astype(jnp.float32), cos, sin, mask, kv_lengths, past_kv)
         return self.norm(x)
+
+
+def collect_kv(sown: dict, num_layers: int) -> tuple[jax.Array, jax.Array]:
+    """The keys and values a `TextDecoder` sowed into `KV_CACHE` (`sown` is its subtree of that collection),
+    each stacked to (layers, batch, length, kv heads, head_dim), whether its layers are scanned or not."""
+    stack = sown["layers"]
+    if "layers" in stack:  # scanned: one entry whose leaves carry the layer axis already
+        return stack["layers"]["key"][0], stack["layers"]["value"][0]
+    per_layer = [stack[f"layers_{i}"] for i in range(num_layers)]
+    return jnp.stack([p["key"][0] for p in per_layer]), jnp.stack([p["value"][0] for p in per_layer])
