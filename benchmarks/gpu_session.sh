@@ -5,7 +5,8 @@
 #   bash benchmarks/gpu_session.sh check:30 qwen:300 policy:250
 #   bash benchmarks/gpu_session.sh sim:200 eval:380
 #   bash benchmarks/gpu_session.sh train:560
-#   POLICY_VARIANTS=anchor4d,anchor4d:unscanned POLICY_ARGS=--breakdown bash benchmarks/gpu_session.sh policy:200
+#   POLICY_VARIANTS=anchor4d,anchor4d:unscanned POLICY_ARGS="--breakdown --cached" bash benchmarks/gpu_session.sh policy:200
+#   GRAPH_VARIANTS=anchor4d GRAPH_ARGS=--breakdown bash benchmarks/gpu_session.sh policy_graphs:70
 #   POLICY_VARIANTS=anchor TRAIN_BATCHES=24,16 TRAIN_ARGS=--all-sizes bash benchmarks/gpu_session.sh policy:100 train:300
 #
 # Needs the wheels that `bash ../shared/tools/device_wheels.sh` stages into .whl (carried with the call).
@@ -30,7 +31,7 @@ for spec in "$@"; do
       # The same policy call with while loops and conditionals inside CUDA graphs too (XLA's default command
       # buffers cover fusions and library calls, not loops): tests whether launches bound the batch-1 call.
       cmd=(env "XLA_FLAGS=${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
-           python3 benchmarks/policy_latency.py --variants "${GRAPH_VARIANTS:-anchor4d}" ${POLICY_ARGS:-} --out "$OUT/policy_latency_graphs.json") ;;
+           python3 benchmarks/policy_latency.py --variants "${GRAPH_VARIANTS:-anchor4d}" ${GRAPH_ARGS:---breakdown} --out "$OUT/policy_latency_graphs.json") ;;
     sim) cmd=(python3 -m anchorvla_jax.sim.bench --batch-sizes 1024 --image-size 224 --steps 10 --repeats 2 --modes physics,render) ;;
     eval) cmd=(python3 benchmarks/eval_full_gpu.py --out "$OUT/eval_full.json") ;;
     train)
