@@ -88,7 +88,7 @@ def main(argv=None):
     ])
     summary = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,
                "params": P.layers.count_params(params), "init_s": init_s, "episodes": 4 * args.episodes,
-               "max_steps": args.max_steps, "image_size": args.image_size, "runs": []}
+               "max_steps": args.max_steps, "image_size": args.image_size, "runtime": runtime.describe(), "runs": []}
     from anchorvla_jax.evaluation import rollout
 
     env = rollout.make_env(args.image_size, args.max_steps)
