@@ -27,14 +27,16 @@ from anchorvla_jax.training import config as config_lib
 
 def time_variant(spec: str, args) -> dict:
     """`spec` is a model variant, optionally suffixed `:unscanned` (the VLM and SE layer stacks Python-unrolled
-    instead of `nn.scan`ned: the same weights in another layout, and no while loop per stack on the device)."""
+    instead of `nn.scan`ned: the same weights in another layout, and no while loop per stack on the device) or
+    `:unrolled` (that, and the DDIM loop unrolled too: the call is straight-line code, one graph of kernels)."""
     variant, _, layout = spec.partition(":")
-    if layout not in ("", "unscanned"):
-        raise ValueError(f"unknown layout suffix {layout!r} in {spec!r}; the one suffix is ':unscanned'")
+    if layout not in ("", "unscanned", "unrolled"):
+        raise ValueError(f"unknown layout suffix {layout!r} in {spec!r}; the suffixes are ':unscanned' and ':unrolled'")
+    unroll = layout == "unrolled"
     c = config_lib.base_config()
     c.model.variant = variant
     c.model.param_dtype = "bfloat16"
-    if layout == "unscanned" or args.flops:
+    if layout in ("unscanned", "unrolled") or args.flops:
         # XLA's cost analysis counts a while loop's body once: the FLOP count needs the layers unrolled.
         c.model.vlm.scan = False
         c.model.spatial_encoder.scan = False
@@ -51,10 +53,10 @@ def time_variant(spec: str, args) -> dict:
     anchors, prefix_length = policy.num_anchor_images, prompts.anchor_prefix_length
 
     def full(p, o, r):
-        return P.sample_actions(model, p, o, r)
+        return P.sample_actions(model, p, o, r, unroll=unroll)
 
     def one_step(p, o, r):
-        return P.sample_actions(model, p, o, r, num_inference_steps=1)
+        return P.sample_actions(model, p, o, r, num_inference_steps=1, unroll=unroll)
 
     def anchor_cache(p, o):
         """What an episode's first step leaves in the runtime's memory: the anchor's ViT embeddings, the decoder prefix."""
@@ -64,7 +66,7 @@ def time_variant(spec: str, args) -> dict:
     def cached(p, o, r, anchor_embeds, prefix):
         current = model.apply({"params": p}, o["images"][:, anchors:], method=P.AnchorVLA4D.encode_images)
         embeds = jax.numpy.concatenate([anchor_embeds.astype(current.dtype), current], axis=1)
-        return P.sample_actions(model, p, o, r, image_embeds=embeds, prefix=prefix)
+        return P.sample_actions(model, p, o, r, image_embeds=embeds, prefix=prefix, unroll=unroll)
 
     with_cache = args.cached and variant != "vanilla"
     result = {"batch": b, "ddim_steps": steps, "prompt_tokens": int(obs["attention_mask"].sum() // b)}
@@ -132,7 +134,7 @@ def _time_call(act, args, iters, extra=()):
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", default="anchor4d,anchor",
-                        help="comma-separated variants, each optionally ':unscanned' (for example anchor4d:unscanned)")
+                        help="comma-separated variants, each optionally ':unscanned' or ':unrolled' (for example anchor4d:unrolled)")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--out", default=None)
     parser.add_argument("--flax-init", action="store_true",

@@ -350,8 +350,11 @@ def sample_loop(
     num_inference_steps: int | None = None,
     sampler: str | None = None,
     eta: float | None = None,
+    unroll: bool = False,
 ) -> jax.Array:
     """Runs the reverse process from `initial_sample` (x_T) with `lax.scan`; traceable inside one `jit`.
+    `unroll` traces every step into straight-line code instead of a device loop (longer compile; at batch 1 on
+    a GPU it lets the whole call run as one graph of kernels).
 
     `denoise_fn(x, t)` gets x shaped like `initial_sample` and `t` an int32 (batch,) vector (every sample at
     the same step) and returns the model output of the config's prediction type. It should close over the
@@ -389,7 +392,7 @@ def sample_loop(
         return x, None
 
     xs = (jnp.asarray(timesteps), jnp.asarray(prev), step_noise)
-    x, _ = jax.lax.scan(body, initial_sample, xs)
+    x, _ = jax.lax.scan(body, initial_sample, xs, unroll=num_steps if unroll else 1)
     return x
 
 

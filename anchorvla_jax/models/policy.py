@@ -386,12 +386,14 @@ def sample_actions(
     image_embeds: jax.Array | None = None,
     per_sample_rngs: jax.Array | None = None,
     prefix: dict | None = None,
+    unroll: bool = False,
 ) -> jax.Array:
     """Denoised action chunks (B, horizon, action_dim) in normalised units, all inside one jit-able call.
 
     The VLM, SE and fusion run once; only the head runs inside the scanned DDIM/DDPM loop.
     `per_sample_rngs` (B keys) makes each sample's noise independent of the batch it is in; `image_embeds`
-    and `prefix` (`anchor_prefix_cache`) are what a runtime cached of the anchor.
+    and `prefix` (`anchor_prefix_cache`) are what a runtime cached of the anchor; `unroll` unrolls the
+    denoising loop (`diffusion.sample_loop`).
     """
     c = model.config
     use_se = c.spatial_encoder_at_inference
@@ -419,7 +421,7 @@ def sample_actions(
         return model.apply(variables, x, t, cond, context, context_mask, method=AnchorVLA4D.predict)
 
     schedule = diff.make_schedule(c.diffusion)
-    return diff.sample_loop(schedule, denoise, initial, step_noise, num_inference_steps=num_inference_steps)
+    return diff.sample_loop(schedule, denoise, initial, step_noise, num_inference_steps=num_inference_steps, unroll=unroll)
 
 
 def frozen_parameter_patterns(config: PolicyConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:

@@ -225,6 +225,23 @@ def test_sample_runs_in_one_jit_with_closed_over_conditioning():
     assert np.all(np.abs(a) <= 1.0 + 1e-6)
 
 
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_unrolled_loop_equals_the_scanned_one(sampler):
+    schedule = D.make_schedule(D.DiffusionConfig.reference(sampler=sampler))
+    x_T = jax.random.normal(jax.random.key(1), (2, 5, 7))
+    noise = jax.random.normal(jax.random.key(2), (10, 2, 5, 7))
+
+    def denoise(x, t):
+        return jnp.tanh(x * 0.3 + t[:, None, None] / 10.0)
+
+    scanned_fn = jax.jit(lambda x, n: D.sample_loop(schedule, denoise, x, n))
+    assert "while" in scanned_fn.lower(x_T, noise).as_text()
+    scanned = scanned_fn(x_T, noise)
+    unrolled_fn = jax.jit(lambda x, n: D.sample_loop(schedule, denoise, x, n, unroll=True))
+    assert "while" not in unrolled_fn.lower(x_T, noise).as_text()
+    np.testing.assert_allclose(np.asarray(unrolled_fn(x_T, noise)), np.asarray(scanned), rtol=1e-6, atol=1e-6)
+
+
 def test_training_target_and_errors():
     schedule = D.make_schedule(D.DiffusionConfig.reference(prediction_type="v_prediction"))
     x0, noise, t = jnp.ones((2, 5, 7)), jnp.full((2, 5, 7), 0.5), jnp.array([0, 9])
