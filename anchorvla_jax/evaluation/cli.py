@@ -40,6 +40,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--anchor_refresh_threshold", type=float, default=None,
                    help="replace the anchor by the current frame when their mean |pixel difference| (0..255) exceeds this")
     p.add_argument("--dataset_name", default=None, help="whose normalisation statistics un-normalise the actions")
+    p.add_argument("--no_anchor_cache", action="store_true",
+                   help="recompute the anchor's ViT embeddings and the decoder's prefix every step, as the reference "
+                        "does (the cached path is exact; this is for checking it)")
     p.add_argument("--output", default="results.json", help="per-episode results and the summary (JSON)")
     p.add_argument("--video_dir", default=None, help="one GIF per episode and one contact sheet per task")
     p.add_argument("--label", default=None, help="row label in the table (default: the policy / checkpoint)")
@@ -76,7 +79,8 @@ def build_policy(args, env=None):
     options = rt.RuntimeOptions(
         execute_steps=args.execute_steps, temporal_ensemble=args.temporal_ensemble, ensemble_weight=args.ensemble_weight,
         anchor_refresh_threshold=args.anchor_refresh_threshold, num_inference_steps=args.num_inference_steps or None,
-        dataset_name=args.dataset_name,
+        dataset_name=args.dataset_name, cache_anchor_embeddings=not args.no_anchor_cache,
+        cache_anchor_prefix=not args.no_anchor_cache,
     )
     return rt.PolicyRuntime.from_checkpoint(args.checkpoint, options, step=args.step)
 

@@ -92,6 +92,11 @@ def test_cached_anchor_embeddings_and_prefix_equal_the_full_pass(runtime, tiny_c
         np.testing.assert_allclose(chunks[1], chunks[2], rtol=1e-4, atol=1e-5)
     # The prefix was taken at the first call and kept: its hidden states are not the zeros it started from.
     assert float(jnp.abs(memories[0]["anchor_prefix"]["hidden"]).max()) > 0.1
+    # eval.py's switch reaches the runtime.
+    from anchorvla_jax.evaluation import cli
+    for flags, cached in (([], True), (["--no_anchor_cache"], False)):
+        built = cli.build_policy(cli.parse_args(["--checkpoint", str(tiny_checkpoint), *flags]))
+        assert built.caches_anchor is cached and built.caches_prefix is cached
 
 
 def test_anchor_is_the_first_frame_unless_refreshed(tiny_checkpoint):
