@@ -252,8 +252,10 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
 def test_cached_anchor_prefix_gives_the_whole_prompt_pass(scan):
     """Decoding only the prompt after the anchor, on the cached keys, values and hidden states of the part up to
     it, gives the whole pass's condition (two instructions of different lengths: different right padding)."""
-    vlm = qwen.Config.preset("tiny").replace(text_stack=layers.StackOptions(scan=scan, remat="full"))
-    config = tiny_config("anchor4d", vlm=vlm)
+    config = tiny_config("anchor4d")  # the tiny preset's decoder layers are unscanned, without remat
+    assert not config.vlm.text_stack.scan
+    if scan:
+        config = tiny_config("anchor4d", vlm=config.vlm.replace(text_stack=layers.StackOptions(scan=True, remat="full")))
     model, params, _ = built(config)
     prompts = PromptBuilder(config)
     batch = observation(model_batch(config, data_batch(), prompts))
