@@ -67,6 +67,8 @@ def main(argv=None):
     parser.add_argument("--flax-init", action="store_true",
                         help="initialise through the model's own init (compiles the forward pass; slow at full size)")
     parser.add_argument("--tiny", action="store_true", help="tiny model sizes, to smoke-test on a CPU")
+    parser.add_argument("--no-anchor-cache", action="store_true",
+                        help="recompute the anchor's ViT embeddings and decoder prefix every step (eval.py --no_anchor_cache)")
     parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
     args = parser.parse_args(argv)
     c = config_lib.from_file(CONFIG)
@@ -78,8 +80,12 @@ def main(argv=None):
     params = P.benchmark_params(model, seed=0, flax_init=args.flax_init)  # the timing does not depend on the values
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0
-    runtime = rt.PolicyRuntime(policy_config, params, bridge_like_statistics(), rt.RuntimeOptions(), experiment_config=c,
-                               checkpoint="random-init (configs/bridge_anchor4d.py)")
+    def make_runtime(cache: bool):
+        options = rt.RuntimeOptions(cache_anchor_embeddings=cache, cache_anchor_prefix=cache)
+        return rt.PolicyRuntime(policy_config, params, bridge_like_statistics(), options, experiment_config=c,
+                                checkpoint="random-init (configs/bridge_anchor4d.py)")
+
+    runtime = make_runtime(not args.no_anchor_cache)
     out_json = args.out or "/tmp/eval_full_gpu.json"
     eval_args = cli.parse_args([
         "--episodes", str(args.episodes), "--seeds", "0", "--max_steps", str(args.max_steps),
@@ -93,7 +99,16 @@ def main(argv=None):
 
     env = rollout.make_env(args.image_size, args.max_steps)
     if not args.no_warmup:
-        summary["warmup_s"] = warm_up(env, runtime, 4 * args.episodes)
+        try:
+            summary["warmup_s"] = warm_up(env, runtime, 4 * args.episodes)
+        except Exception as e:  # the GPU time is scarce: a failing cached path still leaves the uncached figure
+            if not runtime.caches_anchor:
+                raise
+            summary["cached_path_error"] = f"{type(e).__name__}: {str(e)[:500]}"
+            print(f"the cached runtime failed ({summary['cached_path_error']}); timing the uncached one", flush=True)
+            runtime = make_runtime(False)
+            summary["runtime"] = runtime.describe()
+            summary["warmup_s"] = warm_up(env, runtime, 4 * args.episodes)
         print(f"warm-up (compiling env reset, env step and the policy call at batch {4 * args.episodes}): "
               f"{summary['warmup_s']:.1f} s", flush=True)
     for attempt in range(2 if args.repeat else 1):
