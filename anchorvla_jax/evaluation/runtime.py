@@ -14,9 +14,9 @@ from the model's), anchor bookkeeping (first frame, optionally refreshed when th
 frames for the `previous_3` / `stride_20` formats), the ViT on the current view only (the anchor's
 embeddings are cached in the memory at the first step where the format allows, and so are the decoder's
 keys, values and hidden states of the prompt up to the anchor: later calls decode only the current image
-and the instruction), the spatial encoder, decoder, fusion and the whole DDIM loop, un-normalisation, rpy -> axis-angle, gripper 2 (open > 0.5) - 1,
-the first k actions, optional temporal ensembling. Every env carries its own rng key, so an env's actions
-do not depend on the batch it is in.
+and the instruction), the spatial encoder, decoder, fusion and the whole DDIM loop, un-normalisation,
+rpy -> axis-angle, gripper 2 (open > 0.5) - 1, the first k actions, optional temporal ensembling. Every
+env carries its own rng key, so an env's actions do not depend on the batch it is in.
 """
 
 from __future__ import annotations

@@ -264,6 +264,15 @@ class BlockStack(nn.Module):
         return x
 
 
+def sown_per_layer(sown: dict, num_layers: int) -> dict[str, jax.Array]:
+    """What the blocks of one `BlockStack` sowed (`sown`: the stack's subtree of the collection) as
+    {name: value with a leading layer axis}, whether the stack is scanned or not."""
+    if "layers" in sown:  # scanned: one entry whose leaves carry the layer axis already
+        return {name: values[0] for name, values in sown["layers"].items()}
+    per_layer = [sown[f"layers_{i}"] for i in range(num_layers)]
+    return {name: jnp.stack([layer[name][0] for layer in per_layer]) for name in per_layer[0]}
+
+
 def sinusoidal_embedding(positions: jax.Array, dim: int, max_period: float = 10000.0, cos_first: bool = True) -> jax.Array:
     """[cos, sin] (or [sin, cos]) embedding of scalar positions, frequencies max_period^(-k/(dim/2))."""
     half = dim // 2

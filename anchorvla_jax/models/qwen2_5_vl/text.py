@@ -127,8 +127,5 @@ class TextDecoder(nn.Module):
 def collect_kv(sown: dict, num_layers: int) -> tuple[jax.Array, jax.Array]:
     """The keys and values a `TextDecoder` sowed into `KV_CACHE` (`sown` is its subtree of that collection),
     each stacked to (layers, batch, length, kv heads, head_dim), whether its layers are scanned or not."""
-    stack = sown["layers"]
-    if "layers" in stack:  # scanned: one entry whose leaves carry the layer axis already
-        return stack["layers"]["key"][0], stack["layers"]["value"][0]
-    per_layer = [stack[f"layers_{i}"] for i in range(num_layers)]
-    return jnp.stack([p["key"][0] for p in per_layer]), jnp.stack([p["value"][0] for p in per_layer])
+    per_layer = layers.sown_per_layer(sown["layers"], num_layers)
+    return per_layer["key"], per_layer["value"]
