@@ -113,7 +113,45 @@ def main():
     with torch.no_grad():
         theirs = hf.model(**hf_kwargs).last_hidden_state.float().cpu().numpy()
 
+    valid = batch["attention_mask"].astype(bool)
     state = {k: v.detach().cpu().numpy() for k, v in hf.state_dict().items()}
+    results = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu", "date": time.strftime("%Y-%m-%d"),
+               "seq_len": int(batch["input_ids"].shape[1]), "text_layers": config.text.num_hidden_layers,
+               "jax": jax.__version__, "transformers": transformers.__version__, "torch": torch.__version__}
+
+    def save():  # after every section, so a stage that runs out of time still leaves what it measured
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(results, f, indent=2)
+
+    # Transformers' own bf16 pass comes first: it is the cheapest section (eager, no compile) and the yardstick
+    # the others are read against, and its weights leave the GPU before JAX needs the memory.
+    # ---------------- transformers bf16 error and latency, SDPA attention, same GPU, same process
+    hf = hf.to(torch.bfloat16)
+    hf.config._attn_implementation = "sdpa"
+    for sub in (hf.model.visual.config, hf.model.language_model.config):
+        sub._attn_implementation = "sdpa"
+    hf_kwargs["pixel_values"] = hf_kwargs["pixel_values"].to(torch.bfloat16)
+
+    def hf_call(model=hf):
+        with torch.no_grad():
+            out = model.model(**hf_kwargs)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        return out
+
+    err = errors(hf_call().last_hidden_state.float().cpu().numpy(), theirs, valid)
+    results["torch_bf16_rel_err"], results["torch_bf16_rel_err_fro"] = err["max"], err["fro"]
+    print(f"transformers bf16 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
+
+    med, p90 = median_ms(hf_call, warmup=args.warmup, iters=args.iters)
+    results["torch_bf16_sdpa_ms_median"] = med
+    results["torch_bf16_sdpa_ms_p90"] = p90
+    print(f"transformers bf16 sdpa: latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)
+    del hf, hf_call
+    if device == "cuda":
+        torch.cuda.empty_cache()
+    save()
 
     # ---------------- ours, float32 at full matmul precision
     jax.config.update("jax_default_matmul_precision", "highest")
@@ -123,12 +161,10 @@ def main():
     grid = inputs["image_grid_thw"]
     fwd32 = jax.jit(lambda p, i, m, pv: model32.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=grid))
     ours32 = np.asarray(fwd32(params32, batch["input_ids"], batch["attention_mask"], pix["pixel_values"]))
-    valid = batch["attention_mask"].astype(bool)
     err32 = errors(ours32, theirs, valid)
     print(f"float32 relative error {err32['max']:.3e} (Frobenius {err32['fro']:.3e})", flush=True)
-    results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "seq_len": int(batch["input_ids"].shape[1]),
-               "text_layers": config.text.num_hidden_layers, "fp32_rel_err": err32["max"], "fp32_rel_err_fro": err32["fro"],
-               "jax": jax.__version__, "transformers": transformers.__version__, "torch": torch.__version__}
+    results.update(jax_device=jax.devices()[0].device_kind, fp32_rel_err=err32["max"], fp32_rel_err_fro=err32["fro"])
+    save()
 
     # ---------------- ours, bf16 compute on float32 weights (the parity test's and training's setting)
     jax.config.update("jax_default_matmul_precision", "default")
@@ -136,6 +172,7 @@ def main():
     err = errors(bf16_forward(config, "xla", "float32", grid)(params32, *dev_inputs).astype(jnp.float32), theirs, valid)
     results["bf16_compute_fp32_weights_rel_err"], results["bf16_compute_fp32_weights_rel_err_fro"] = err["max"], err["fro"]
     print(f"ours bf16 compute, float32 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
+    save()
 
     # ---------------- ours, bf16 compute with bf16 weights (inference setting)
     params16 = jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16), params32)
@@ -152,34 +189,11 @@ def main():
         results[f"jax_bf16_{impl}_ms_p90"] = p90
         print(f"ours bf16 weights, attention={impl}: rel err {err16['max']:.3e} (Frobenius {err16['fro']:.3e}), "
               f"latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)
+        save()
     del params16
 
-    # ---------------- transformers bf16 latency, SDPA attention, same GPU, same process
-    hf = hf.to(torch.bfloat16)
-    hf.config._attn_implementation = "sdpa"
-    for sub in (hf.model.visual.config, hf.model.language_model.config):
-        sub._attn_implementation = "sdpa"
-    hf_kwargs["pixel_values"] = hf_kwargs["pixel_values"].to(torch.bfloat16)
-
-    def hf_call():
-        with torch.no_grad():
-            out = hf.model(**hf_kwargs)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        return out
-
-    err = errors(hf_call().last_hidden_state.float().cpu().numpy(), theirs, valid)
-    results["torch_bf16_rel_err"], results["torch_bf16_rel_err_fro"] = err["max"], err["fro"]
-    print(f"transformers bf16 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
-
-    med, p90 = median_ms(hf_call, warmup=args.warmup, iters=args.iters)
-    results["torch_bf16_sdpa_ms_median"] = med
-    results["torch_bf16_sdpa_ms_p90"] = p90
-    print(f"transformers bf16 sdpa: latency median {med:.2f} ms (p90 {p90:.2f})", flush=True)
     print(json.dumps(results, indent=2))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=2)
+    save()
 
 
 if __name__ == "__main__":
