@@ -2,7 +2,7 @@
 # One device-machine call that runs several GPU benchmarks in turn, each under its own time limit, so
 # that one failing or overrunning stage still leaves the others' figures. Logs and JSON land in $OUT.
 #
-#   bash benchmarks/gpu_session.sh check:30 qwen:300 policy:250
+#   bash benchmarks/gpu_session.sh check:40 qwen:300 policy:250
 #   bash benchmarks/gpu_session.sh sim:200 eval:380
 #   bash benchmarks/gpu_session.sh train:560
 #   POLICY_VARIANTS=anchor4d,anchor4d:unscanned POLICY_ARGS="--breakdown --cached" bash benchmarks/gpu_session.sh policy:200
@@ -37,10 +37,10 @@ for spec in "$@"; do
     train)
       # Two bracketing sizes by card memory, then --fit: a line through their compiled memories predicts the
       # largest batch that fits, which is tried next (bisecting if the line was off). On the H100
-      # (2026-12-15) batch 24 compiled to 20.6 GiB of temporaries with 27.2 GiB free after the 48 GiB state.
-      # Each compile costs about 100 s there.
+      # (2026-12-15 08:52 UTC) the search from 44,32 ran 52, 56 and 60 (25.9 GiB of temporaries with 27.2 GiB
+      # free after the 48 GiB state), so the H100 starts at 60,48. Each compile costs about 75 s there.
       mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)
-      if [ "${mib:-0}" -gt 100000 ]; then batches=160,64; else batches=40,24; fi
+      if [ "${mib:-0}" -gt 100000 ]; then batches=160,96; else batches=60,48; fi
       cmd=(python3 benchmarks/train_step_gpu.py --batch-sizes "${TRAIN_BATCHES:-$batches}" --fit --deadline-s $((limit - 130)) ${TRAIN_ARGS:-} --out "$OUT/train_step.json") ;;
     *) echo "unknown stage $stage"; continue ;;
   esac
