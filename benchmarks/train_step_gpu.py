@@ -14,6 +14,11 @@ Batch sizes are tried in the order given, largest first; the first that runs end
 memory (temporaries + arguments + outputs not aliased to the donated state) exceeds what the device
 has free is skipped without running, and an out-of-memory error at run time moves on to the next.
 `--deadline-s` stops trying new sizes once that much wall time has gone.
+
+`--update` also measures the optimizer half of the step alone (`training.train_step.guarded_update`: gradient
+norm, finite check, AdamW, frozen groups kept), the part that does not depend on the batch size: XLA's bytes
+accessed for it and, on a device, its time. `--batch-sizes "" --update --compile-only` gives the bytes on a CPU
+in seconds.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import time
 os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.95")
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from anchorvla_jax.models import policy as P
@@ -37,6 +43,8 @@ from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import loop
 from anchorvla_jax.training import setup as setup_lib
 from anchorvla_jax.training.metrics import peak_flops_per_device
+from anchorvla_jax.training.optimizer import FROZEN
+from anchorvla_jax.training.train_step import guarded_update
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 GIB = 1024**3
@@ -74,6 +82,16 @@ def make_config(batch_size: int, tiny: bool, store_dir: str, settings: list[str]
     return c
 
 
+def build_setup(batch_size: int, args, store_dir: str):
+    """(config, TrainSetup) of the benchmark at one batch size."""
+    c = make_config(batch_size, args.tiny, store_dir, args.set)
+    ts, _ = setup_lib.build(c, batches=iter(()), stats={})
+    if not args.flax_init:  # the step's time does not depend on the values; its compile-free init saves minutes
+        model = P.AnchorVLA4D(config_lib.policy_config(c.model))
+        ts = dataclasses.replace(ts, init_params=lambda rng, model=model: P.timing_params(model, seed=0))
+    return c, ts
+
+
 def synthetic_batch(batch_size: int, image_size: int, horizon: int, seed: int = 0) -> dict:
     """One host batch as the data pipeline yields it (anchor = the episode's first frame)."""
     rng = np.random.default_rng(seed)
@@ -107,6 +125,54 @@ def compiled_bytes(compiled) -> dict:
         "alias_gib": m.alias_size_in_bytes / GIB,
         "generated_code_gib": m.generated_code_size_in_bytes / GIB,
     }
+
+
+def cost_of(compiled) -> dict:
+    """XLA's own estimate of a compiled call's FLOPs and bytes read and written."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost or {}
+    return {"xla_flops": float(cost.get("flops", 0.0)), "xla_bytes_accessed": float(cost.get("bytes accessed", 0.0))}
+
+
+def measure_update(ts, shardings, state, steps: int) -> dict:
+    """The optimizer half of the step alone (`training.train_step.guarded_update`: gradient norm, finite check,
+    AdamW, the frozen groups kept), which does not depend on the batch size: XLA's bytes accessed for it and,
+    with a device `state`, its median time on zero gradients. Frozen leaves get zero gradients inside, as
+    the step's stop_gradient gives them, so their gradient buffers are never read."""
+
+    def update(params, opt_state, grads):
+        grads = jax.tree_util.tree_map(lambda g, lbl: jnp.zeros_like(g) if lbl == FROZEN else g, grads, ts.labels)
+        new_params, new_opt_state, _, _ = guarded_update(ts.tx, ts.labels, params, opt_state, grads, jnp.zeros(()))
+        return new_params, new_opt_state
+
+    fn = jax.jit(update, in_shardings=(shardings.params, shardings.opt_state, shardings.params),
+                 out_shardings=(shardings.params, shardings.opt_state), donate_argnums=(0, 1))
+    abstract = loop.abstract_train_state(ts, shardings) if state is None else state
+    grads = jax.tree_util.tree_map(lambda p, s: jax.ShapeDtypeStruct(p.shape, p.dtype, sharding=s), abstract.params,
+                                   shardings.params)
+    t0 = time.perf_counter()
+    with jax.set_mesh(ts.mesh):
+        compiled = fn.lower(abstract.params, abstract.opt_state, grads).compile()
+    result = {"compile_s": time.perf_counter() - t0, **cost_of(compiled),
+              "trainable_params": int(sum(x.size for x, lbl in zip(jax.tree_util.tree_leaves(abstract.params),
+                                                                     jax.tree_util.tree_leaves(ts.labels)) if lbl != FROZEN))}
+    result["bytes_per_trainable_param"] = result["xla_bytes_accessed"] / max(result["trainable_params"], 1)
+    if state is None:
+        return result
+    with jax.set_mesh(ts.mesh):
+        zeros = jax.jit(lambda p: jax.tree_util.tree_map(jnp.zeros_like, p), out_shardings=shardings.params)(state.params)
+        params, opt_state = state.params, state.opt_state
+        times = []
+        for i in range(steps + 2):  # two warm-up calls
+            t0 = time.perf_counter()
+            params, opt_state = compiled(params, opt_state, zeros)
+            jax.block_until_ready(params)
+            if i >= 2:
+                times.append(time.perf_counter() - t0)
+    result["update_s"] = float(np.median(times))
+    result["achieved_bytes_per_s"] = result["xla_bytes_accessed"] / result["update_s"]
+    result["state"] = dataclasses.replace(state, params=params, opt_state=opt_state)  # the donated state, rebound
+    return result
 
 
 def is_oom(error: Exception) -> bool:
@@ -171,6 +237,9 @@ def main(argv=None):
                         help="after the sizes given, fit compiled memory against batch size and try the predicted largest "
                              "batch that fits, until the largest that ran and the smallest refused are --fit-multiple apart")
     parser.add_argument("--fit-multiple", type=int, default=4)
+    parser.add_argument("--update", action="store_true",
+                        help="also time the optimizer half of the step alone (the batch-independent part) and report "
+                             "XLA's bytes accessed for it; with --compile-only, only the bytes")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, repeatable (for example --set model.vlm.remat=dots)")
     parser.add_argument("--out", default=None)
@@ -181,19 +250,15 @@ def main(argv=None):
     results = {"device": device.device_kind, "devices": jax.device_count(), "date": time.strftime("%Y-%m-%d"),
                "jax": jax.__version__, "peak_flops_per_device": peak, "settings": args.set, "runs": []}
     store_dir = tempfile.mkdtemp(prefix="train_bench_store_")  # named by the config; never read (batches given)
-    state = None
-    queue = [int(b) for b in args.batch_sizes.split(",")]
+    state = ts = None
+    queue = [int(b) for b in args.batch_sizes.split(",") if b.strip()]  # empty: --update alone
     while queue:
         batch_size = queue.pop(0)
         if time.perf_counter() - start > args.deadline_s:
             print(f"deadline reached; batch {batch_size} not tried", flush=True)
             break
-        c = make_config(batch_size, args.tiny, store_dir, args.set)
+        c, ts = build_setup(batch_size, args, store_dir)
         host = synthetic_batch(batch_size, c.model.image_size, c.model.action_horizon)
-        ts, cfg = setup_lib.build(c, batches=iter(()), stats={})
-        if not args.flax_init:  # the step's time does not depend on the values; its compile-free init saves minutes
-            model = P.AnchorVLA4D(config_lib.policy_config(c.model))
-            ts = dataclasses.replace(ts, init_params=lambda rng, model=model: P.timing_params(model, seed=0))
         shardings = loop.train_state_shardings(ts)
         if args.compile_only:
             abstract = loop.abstract_train_state(ts, shardings)
@@ -276,6 +341,21 @@ def main(argv=None):
                 json.dump(results, f, indent=2)
         if "step_s" in run and not (args.all_sizes or args.fit):
             break  # sizes go largest first: the first that runs is the largest that fits
+    if args.update:
+        if ts is None:  # no batch sizes: the update alone (it does not depend on the batch size)
+            _, ts = build_setup(1, args, store_dir)
+            shardings = loop.train_state_shardings(ts)
+        if state is None and not args.compile_only:  # no size ran, or the last failed with the state donated
+            with jax.set_mesh(ts.mesh):
+                state = jax.jit(loop.fresh_state_fn(ts), out_shardings=shardings)(jax.random.PRNGKey(0))
+        update = measure_update(ts, shardings, None if args.compile_only else state, args.steps)
+        state = update.pop("state", state)
+        results["update"] = update
+        line = f"optimizer update alone: XLA reads and writes {update['xla_bytes_accessed'] / 1e9:.1f} GB " \
+               f"({update['bytes_per_trainable_param']:.1f} bytes per trainable parameter)"
+        if "update_s" in update:
+            line += f", {update['update_s'] * 1e3:.1f} ms ({update['achieved_bytes_per_s'] / 1e12:.2f} TB/s)"
+        print(line, flush=True)
     results["largest_batch_run"], results["smallest_batch_refused"] = bracket(results["runs"])
     timed = [(r["batch_size"], r["step_s"]) for r in results["runs"] if "step_s" in r]
     if len({b for b, _ in timed}) >= 2:  # step = fixed (optimizer update, launch) + per sample (forward/backward)

@@ -209,6 +209,10 @@ def _scan_adaptor(block_cls: type[nn.Module]) -> type[nn.Module]:
 STACKED_COLLECTIONS = ("intermediates", "kv_cache")
 
 
+# The logical name of the leading axis that a scanned BlockStack gives its layers' parameters.
+LAYER_AXIS = "layers"
+
+
 class BlockStack(nn.Module):
     """`num_layers` copies of `block_cls(**block_kwargs)` applied in sequence.
 
@@ -245,7 +249,7 @@ class BlockStack(nn.Module):
                 split_rngs={"params": True},
                 in_axes=in_axes,
                 length=self.num_layers,
-                metadata_params={nn.PARTITION_NAME: "layers"},
+                metadata_params={nn.PARTITION_NAME: LAYER_AXIS},
             )(**self.block_kwargs, name="layers")
             x, ys = scanned(x, *args)
             return (x, ys) if self.collect_outputs else x

@@ -9,6 +9,9 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 import optax
+from flax import linen as nn
+
+from anchorvla_jax.models import layers
 
 TRAIN, FROZEN = "train", "frozen"
 
@@ -79,18 +82,33 @@ def trainable_labels(params: Any, frozen: Sequence[str] = (), unfrozen: Sequence
     return jax.tree_util.tree_map(label, path_names(params))
 
 
-def _decay_mask(params: Any) -> Any:
-    """Weight decay on matrices only: biases, norm scales and 1-d tokens are not decayed."""
-    return jax.tree_util.tree_map(lambda p: jnp.ndim(p) >= 2, params)
+def decay_mask(params: Any) -> Any:
+    """Weight decay on matrices only: biases, norm scales and 1-d tokens are not decayed.
+
+    Given boxed parameters (`nn.Partitioned` leaves, as `policy.abstract_params(..., boxed=True)` gives),
+    the rank counts the logical axes other than `layers.LAYER_AXIS`, so a stack decays the same tensors
+    whether it is scanned (a leading layer axis on every leaf) or unrolled. Plain arrays fall back to
+    their number of dimensions, which counts a scanned stack's layer axis as a matrix dimension.
+    Returns a tree of bools shaped like the unboxed parameters."""
+
+    def is_matrix(leaf) -> bool:
+        names = getattr(leaf, "names", None)
+        if names is None:
+            return jnp.ndim(leaf) >= 2
+        return sum(1 for name in names if name != layers.LAYER_AXIS) >= 2
+
+    return jax.tree_util.tree_map(is_matrix, params, is_leaf=lambda x: isinstance(x, nn.meta.AxisMetadata))
 
 
-def make_optimizer(cfg: OptimizerConfig, labels: Any) -> optax.GradientTransformation:
+def make_optimizer(cfg: OptimizerConfig, labels: Any, decay: Any = None) -> optax.GradientTransformation:
+    """AdamW (optionally after gradient clipping) on the TRAIN leaves of `labels`. `decay`: which leaves
+    weight decay reaches, from `decay_mask` of the boxed parameters; without it, by each array's rank."""
     parts = []
     if cfg.grad_clip_norm is not None:
         parts.append(optax.clip_by_global_norm(cfg.grad_clip_norm))
     parts.append(
         optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay,
-                    mask=_decay_mask, mu_dtype=None if cfg.mu_dtype == "float32" else jnp.dtype(cfg.mu_dtype))
+                    mask=decay_mask if decay is None else decay, mu_dtype=None if cfg.mu_dtype == "float32" else jnp.dtype(cfg.mu_dtype))
     )
     train = optax.chain(*parts)
     # Frozen parameters get neither moments (set_to_zero keeps no state) nor updates.

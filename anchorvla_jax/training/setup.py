@@ -92,7 +92,7 @@ def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
     plain = nn.meta.unbox(boxed)
     frozen, unfrozen = P.frozen_parameter_patterns(policy)
     labels = opt.trainable_labels(plain, frozen + tuple(c.optimizer.frozen), unfrozen + tuple(c.optimizer.unfrozen))
-    tx = opt.make_optimizer(config_lib.optimizer_config(c), labels)
+    tx = opt.make_optimizer(config_lib.optimizer_config(c), labels, decay=opt.decay_mask(boxed))
 
     if batches is None:
         from anchorvla_jax.data.pipeline import dataset_statistics, make_iterator

@@ -29,6 +29,30 @@ def _freeze(params: Any, labels: Any) -> Any:
     return jax.tree_util.tree_map(lambda p, lbl: jax.lax.stop_gradient(p) if lbl == FROZEN else p, params, labels)
 
 
+def guarded_update(tx: optax.GradientTransformation, labels: Any, params: Any, opt_state: Any, grads: Any,
+                   loss: jax.Array) -> tuple[Any, Any, jax.Array, jax.Array]:
+    """The optimizer half of the train step: `(new params, new opt state, grad norm, finite)`, where a
+    non-finite loss or gradient norm keeps the params and the optimizer state as they were. The part of a
+    step that does not depend on the batch size; benchmarks/train_step_gpu.py times it on its own."""
+    grad_norm = optax.global_norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+
+    def update(operand):
+        params, opt_state, grads = operand
+        updates, new_opt_state = tx.update(grads, opt_state, params)
+        return apply_updates(params, updates, labels), new_opt_state
+
+    def keep(operand):
+        params, opt_state, _ = operand
+        return params, opt_state
+
+    # A conditional, not jnp.where(finite, new, old): a select keeps the old and the new parameters
+    # and moments alive together (one extra copy of the fp32 state, 17 GiB at full size), while each
+    # branch of a cond updates the donated buffers in place.
+    new_params, new_opt_state = jax.lax.cond(finite, update, keep, (params, opt_state, grads))
+    return new_params, new_opt_state, grad_norm, finite
+
+
 def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: Any, grad_accum_steps: int = 1) -> Callable:
     """Returns `step(state, batch) -> (state, metrics)`, pure, to be jitted with the state donated.
 
@@ -74,22 +98,7 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: A
             loss = loss * scale
             aux = jax.tree_util.tree_map(lambda a: a * scale, aux)
 
-        grad_norm = optax.global_norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-
-        def update(operand):
-            params, opt_state, grads = operand
-            updates, new_opt_state = tx.update(grads, opt_state, params)
-            return apply_updates(params, updates, labels), new_opt_state
-
-        def keep(operand):
-            params, opt_state, _ = operand
-            return params, opt_state
-
-        # A conditional, not jnp.where(finite, new, old): a select keeps the old and the new parameters
-        # and moments alive together (one extra copy of the fp32 state, 17 GiB at full size), while each
-        # branch of a cond updates the donated buffers in place.
-        new_params, new_opt_state = jax.lax.cond(finite, update, keep, (state.params, state.opt_state, grads))
+        new_params, new_opt_state, grad_norm, finite = guarded_update(tx, labels, state.params, state.opt_state, grads, loss)
 
         new_state = TrainState(
             step=state.step + jnp.where(finite, 1, 0).astype(state.step.dtype),
