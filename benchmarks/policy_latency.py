@@ -23,6 +23,7 @@ from anchorvla_jax.models import diffusion
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models.policy_inputs import PromptBuilder
 from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training.metrics import xla_cost
 
 
 def time_variant(spec: str, args) -> dict:
@@ -110,10 +111,7 @@ def time_variant(spec: str, args) -> dict:
 
 
 def _tflop(fn, params, obs, key, *extra) -> float:
-    lowered = jax.jit(fn).lower(params, obs, key, *extra)
-    cost = lowered.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    return float(cost["flops"]) / 1e12
+    return xla_cost(jax.jit(fn).lower(params, obs, key, *extra))["flops"] / 1e12
 
 
 def _time_call(act, args, iters, extra=()):

@@ -42,8 +42,8 @@ from anchorvla_jax.models import policy as P
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import loop
 from anchorvla_jax.training import setup as setup_lib
-from anchorvla_jax.training.metrics import peak_flops_per_device
-from anchorvla_jax.training.optimizer import FROZEN
+from anchorvla_jax.training.metrics import peak_flops_per_device, xla_cost
+from anchorvla_jax.training.optimizer import FROZEN, TRAIN
 from anchorvla_jax.training.train_step import guarded_update
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
@@ -127,13 +127,6 @@ def compiled_bytes(compiled) -> dict:
     }
 
 
-def cost_of(compiled) -> dict:
-    """XLA's own estimate of a compiled call's FLOPs and bytes read and written."""
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost or {}
-    return {"xla_flops": float(cost.get("flops", 0.0)), "xla_bytes_accessed": float(cost.get("bytes accessed", 0.0))}
-
-
 def measure_update(ts, shardings, state, steps: int) -> dict:
     """The optimizer half of the step alone (`training.train_step.guarded_update`: gradient norm, finite check,
     AdamW, the frozen groups kept), which does not depend on the batch size: XLA's bytes accessed for it and,
@@ -153,9 +146,9 @@ def measure_update(ts, shardings, state, steps: int) -> dict:
     t0 = time.perf_counter()
     with jax.set_mesh(ts.mesh):
         compiled = fn.lower(abstract.params, abstract.opt_state, grads).compile()
-    result = {"compile_s": time.perf_counter() - t0, **cost_of(compiled),
-              "trainable_params": int(sum(x.size for x, lbl in zip(jax.tree_util.tree_leaves(abstract.params),
-                                                                     jax.tree_util.tree_leaves(ts.labels)) if lbl != FROZEN))}
+    cost = xla_cost(compiled)
+    result = {"compile_s": time.perf_counter() - t0, "xla_flops": cost["flops"], "xla_bytes_accessed": cost["bytes_accessed"],
+              "trainable_params": ts.meta["parameter_counts"][TRAIN]}
     result["bytes_per_trainable_param"] = result["xla_bytes_accessed"] / max(result["trainable_params"], 1)
     if state is None:
         return result

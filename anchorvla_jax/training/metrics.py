@@ -65,6 +65,14 @@ class MetricsWriter:
                 self._tb.close()
 
 
+def xla_cost(lowered_or_compiled) -> dict[str, float]:
+    """XLA's own estimate for a lowered or compiled call: {"flops", "bytes_accessed"} (jax returns the
+    analysis as a dict, or as a one-element list in some versions)."""
+    cost = lowered_or_compiled.cost_analysis()
+    cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
+    return {"flops": float(cost.get("flops", 0.0)), "bytes_accessed": float(cost.get("bytes accessed", 0.0))}
+
+
 def _scalar(value: Any):
     if isinstance(value, (str, int, float, bool)):
         return value
