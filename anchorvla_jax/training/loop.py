@@ -183,8 +183,8 @@ def run(setup: TrainSetup, cfg: LoopConfig, return_state: bool = False) -> dict 
     last_saved = checkpointer.latest_step()
 
     def save(force: bool = False):
+        """Saves the state at the host's step count, which a flush has just made exact."""
         nonlocal last_saved
-        step = int(state.step)
         if step == last_saved:
             return
         data_state = setup.batches.get_state()
@@ -195,10 +195,70 @@ def run(setup: TrainSetup, cfg: LoopConfig, return_state: bool = False) -> dict 
 
     bar = tqdm(total=cfg.total_steps, initial=start_step, disable=not cfg.progress_bar or jax.process_index() != 0,
                desc="train", dynamic_ncols=True)
+    # The host counts steps as taken when it dispatches them and learns better at a flush, the only place where
+    # step results come to the host (as in openpi and big_vision): the device runs ahead of the host between
+    # log steps instead of waiting for a copy after every step. A refused (non-finite) step leaves the state
+    # unchanged on the device, so acting on it a few steps late loses nothing.
+    step = start_step
+    pending: list = []  # device metrics of the steps dispatched since the last flush, in order
     window_start, window_steps = time.perf_counter(), 0
+
+    def flush(log_step: bool) -> None:
+        """Fetches the pending steps' metrics (one transfer), acts on each in order: a non-finite one stops the
+        run (naming its step) or is counted and skipped; the count of taken steps is set to the device's."""
+        nonlocal step, pending, window_start, window_steps
+        if not pending:
+            return
+        fetched, taken, skipped = _fetch((pending, state.step, state.skipped_steps))
+        pending = []
+        true_step = step - len(fetched)  # exact: the previous flush made it so
+        skipped_before = int(skipped) - sum(not bool(m["finite"]) for m in fetched)
+        last_finite = None
+        for metrics in fetched:
+            if not bool(metrics["finite"]):
+                skipped_before += 1
+                if cfg.nan_policy == "stop" or skipped_before > cfg.max_skipped_steps:
+                    checkpointer.wait()
+                    # Every saved state passed the guard, so the latest checkpoint is a good one.
+                    raise NonFiniteLossError(
+                        f"{_non_finite_cause(metrics)} at step {true_step + 1}; the state was not "
+                        f"updated. Last good checkpoint: "
+                        f"{checkpointer.directory / str(last_saved) if last_saved is not None else 'none yet'}. "
+                        "Set train.nan_policy='skip' to skip such steps."
+                    )
+                log.warning("skipped step %d: %s (%d skipped so far)", true_step + 1, _non_finite_cause(metrics),
+                            skipped_before)
+                writer.write(true_step + 1, {"skipped_steps": skipped_before})
+                continue
+            true_step += 1
+            window_steps += 1
+            last_finite = metrics
+            if summary["first_loss"] is None:
+                summary["first_loss"] = float(metrics["loss"])
+            summary["last_loss"] = float(metrics["loss"])
+        if true_step != int(taken):
+            raise RuntimeError(f"the loop counted {true_step} steps, the train state {int(taken)}")
+        step = true_step
+        bar.n = step
+        bar.refresh()
+        if log_step and last_finite is not None:
+            elapsed = time.perf_counter() - window_start
+            steps_per_s = window_steps / max(elapsed, 1e-9)
+            samples_per_s = steps_per_s * setup.global_batch_size
+            record = {k: v for k, v in last_finite.items() if k != "finite"}
+            record.update(steps_per_s=steps_per_s, samples_per_s=samples_per_s,
+                          samples_per_s_per_device=samples_per_s / jax.device_count())
+            if setup.flops_per_sample and peak:
+                record["mfu"] = samples_per_s * setup.flops_per_sample / (peak * jax.device_count())
+            if setup.host_metrics is not None:
+                record.update(setup.host_metrics())
+            writer.write(step, record)
+            bar.set_postfix(loss=f"{float(last_finite['loss']):.4f}", sps=f"{samples_per_s:.1f}", refresh=False)
+            window_start, window_steps = time.perf_counter(), 0
+
     try:
         with _StopFlag() as stop, jax.set_mesh(mesh):
-            while int(state.step) < cfg.total_steps:
+            while step < cfg.total_steps:
                 host_batch = next(setup.batches)
                 batch = setup.to_device(host_batch)
                 if compiled_step is None:
@@ -207,53 +267,21 @@ def run(setup: TrainSetup, cfg: LoopConfig, return_state: bool = False) -> dict 
                     # between CPU processes fails after 30 s of waiting for its peers.
                     compiled_step = step_fn.lower(state, batch).compile()
                     distributed.barrier("anchorvla_train_step_compiled")
-                previous_step = int(state.step)
                 state, metrics = compiled_step(state, batch)
-                metrics = jax.device_get(metrics)
-                checkpointer.poll()  # seals a finished asynchronous save
-                loss = float(metrics["loss"])
-                if not bool(metrics["finite"]):
-                    skipped = int(state.skipped_steps)
-                    if cfg.nan_policy == "stop" or skipped > cfg.max_skipped_steps:
-                        checkpointer.wait()
-                        # Every saved state passed the guard, so the latest checkpoint is a good one.
-                        raise NonFiniteLossError(
-                            f"{_non_finite_cause(metrics)} at step {previous_step + 1}; the state was not "
-                            f"updated. Last good checkpoint: "
-                            f"{checkpointer.directory / str(last_saved) if last_saved is not None else 'none yet'}. "
-                            "Set train.nan_policy='skip' to skip such steps."
-                        )
-                    log.warning("skipped step %d: %s (%d skipped so far)", previous_step + 1,
-                                _non_finite_cause(metrics), skipped)
-                    writer.write(previous_step + 1, {"skipped_steps": skipped})
-                    if _stopped(stop, summary):
-                        break
-                    continue
-                if summary["first_loss"] is None:
-                    summary["first_loss"] = loss
-                summary["last_loss"] = loss
-                step = int(state.step)
-                window_steps += 1
+                pending.append(metrics)
+                step += 1  # until the flush says otherwise
                 bar.update(1)
-                if step % cfg.log_every == 0 or step == cfg.total_steps:
-                    elapsed = time.perf_counter() - window_start
-                    steps_per_s = window_steps / max(elapsed, 1e-9)
-                    samples_per_s = steps_per_s * setup.global_batch_size
-                    record = {k: v for k, v in metrics.items() if k != "finite"}
-                    record.update(steps_per_s=steps_per_s, samples_per_s=samples_per_s,
-                                  samples_per_s_per_device=samples_per_s / jax.device_count())
-                    if setup.flops_per_sample and peak:
-                        record["mfu"] = samples_per_s * setup.flops_per_sample / (peak * jax.device_count())
-                    if setup.host_metrics is not None:
-                        record.update(setup.host_metrics())
-                    writer.write(step, record)
-                    bar.set_postfix(loss=f"{loss:.4f}", sps=f"{samples_per_s:.1f}", refresh=False)
-                    window_start, window_steps = time.perf_counter(), 0
-                if step % cfg.checkpoint_every == 0 or step == cfg.total_steps:
-                    save()
+                checkpointer.poll()  # seals a finished asynchronous save
                 # A signal may reach the hosts at different steps: all stop after the first step any saw it.
-                if _stopped(stop, summary):
+                stopping = _stopped(stop, summary)
+                log_step = step % cfg.log_every == 0 or step >= cfg.total_steps
+                if log_step or step % cfg.checkpoint_every == 0 or stopping:
+                    flush(log_step)
+                    if step % cfg.checkpoint_every == 0 or step == cfg.total_steps:
+                        save()
+                if stopping:
                     break
+            flush(log_step=True)
             save(force=True)
     finally:
         bar.close()
@@ -265,6 +293,11 @@ def run(setup: TrainSetup, cfg: LoopConfig, return_state: bool = False) -> dict 
         last_checkpoint=str(checkpointer.directory / str(last_saved)) if last_saved is not None else None,
     )
     return (summary, state) if return_state else summary
+
+
+def _fetch(tree: Any) -> Any:
+    """The loop's one device-to-host copy of step results (at log steps, checkpoint steps, a stop and the end)."""
+    return jax.device_get(tree)
 
 
 def _non_finite_cause(metrics: dict) -> str:

@@ -63,8 +63,9 @@ def toy_setup(tx: optax.GradientTransformation | None = None, learning_rate: flo
         meta={"model_fingerprint": "toy-least-squares"})
 
 
-def toy_loop_config(workdir, total_steps: int, checkpoint_every: int = 2, **overrides) -> loop.LoopConfig:
-    return loop.LoopConfig(total_steps=total_steps, workdir=str(workdir), log_every=1,
+def toy_loop_config(workdir, total_steps: int, checkpoint_every: int = 2, log_every: int = 1,
+                    **overrides) -> loop.LoopConfig:
+    return loop.LoopConfig(total_steps=total_steps, workdir=str(workdir), log_every=log_every,
                            checkpoint_every=checkpoint_every, async_checkpoints=False, progress_bar=False,
                            tensorboard=False, **overrides)
 
