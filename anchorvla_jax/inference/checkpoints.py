@@ -3,6 +3,7 @@ state) and one dataset's normalisation statistics, all from `checkpoints/<step>/
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Any
 
@@ -12,6 +13,7 @@ import ml_collections
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.training import checkpoint as ckpt_lib
 from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training.prompts import policy_and_prompts, tokenizer_for
 
 
 @dataclasses.dataclass
@@ -79,7 +81,6 @@ def load_training_checkpoint(path, step: int | None = None, dataset_name: str | 
     """A workdir, its checkpoints/ directory or one checkpoints/<step>/ directory (latest step by default).
     The tokenizer is the one the checkpoint recorded (its run's copy, or the directory `tokenizer` names
     instead); another one is refused."""
-    from anchorvla_jax.training.prompts import tokenizer_for
 
     meta, step_dir = ckpt_lib.read_meta(path, step)
     if "config" not in meta:
@@ -95,7 +96,12 @@ def load_training_checkpoint(path, step: int | None = None, dataset_name: str | 
 def random_bundle(experiment_config: ml_collections.ConfigDict, seed: int = 0,
                   source: str = "random weights (timing and tests only)") -> PolicyBundle:
     """Random weights (`models.policy.timing_params`: no init compile) and made-up statistics in which every
-    dimension spans [-0.5, 0.5]: the shapes and costs of a trained policy for timings and tests, not its actions."""
+    dimension spans [-0.5, 0.5]: the shapes and costs of a trained policy for timings and tests, not its actions.
+    A derived prompt length (`model.prompt_length = 0`) is resolved as training would without data: from the
+    SimplerEnv instructions and the configured tokenizer."""
+    if not experiment_config.model.prompt_length:
+        experiment_config = copy.deepcopy(experiment_config)
+        experiment_config.model.prompt_length = policy_and_prompts(experiment_config)[0].prompt_length
     policy_config = config_lib.policy_config(experiment_config.model)
     params = P.timing_params(P.AnchorVLA4D(policy_config), seed=seed)
 

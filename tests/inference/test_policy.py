@@ -83,3 +83,21 @@ def test_observations_it_cannot_use_are_clear_errors(robot_policy):
         with pytest.raises(ObservationError, match=message):
             p.act(bad)
     assert int(p.episode["step"][0]) == 0  # nothing was consumed by the refused observations
+
+
+def test_random_weights_of_a_config_with_a_derived_prompt_length_make_a_policy():
+    """benchmarks/serving_latency.py at full size stopped here on the GPU (2026-12-24): a config whose
+    `model.prompt_length` is 0 (derived) gave the policy no room for the instruction."""
+    from anchorvla_jax.inference.checkpoints import random_bundle
+    from anchorvla_jax.inference.policy import Policy
+    from anchorvla_jax.training import config as config_lib
+
+    c = config_lib.base_config()
+    config_lib.use_tiny_sizes(c.model)
+    assert c.model.prompt_length == 0
+    bundle = random_bundle(c)
+    assert c.model.prompt_length == 0  # the caller's config is left as it was
+    assert bundle.experiment_config.model.prompt_length >= 16
+    policy = Policy(bundle)
+    policy.prompts.ids("stack the green block on the yellow block")
+    assert policy.prompts.truncated == 0  # the longest SimplerEnv instruction fits whole
