@@ -42,11 +42,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    from anchorvla_jax.compile_cache import enable_compile_cache  # jax: `--help` stays fast without it
+    # deferred (here and below): the arguments are checked and `--help` answers before jax loads
+    from anchorvla_jax.compile_cache import enable_compile_cache
     from anchorvla_jax.logs import quiet_library_logs
 
     quiet_library_logs(args.log_file)
     enable_compile_cache()
+    # deferred: after the compile cache is set, before anything compiles
     from anchorvla_jax.inference.policy import Policy, PolicyOptions
     from anchorvla_jax.serving.server import PolicyServer
 

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from anchorvla_jax.data import convert, pipeline, rlds
+
 
 def synthetic_frames(num_frames: int, rng: np.random.Generator, size: int = 256) -> np.ndarray:
     """Smooth scene-like uint8 frames whose q95 JPEGs are about the size of BridgeData V2 (~24 KB vs 23.5 KB).
@@ -42,7 +44,6 @@ def synthetic_frames(num_frames: int, rng: np.random.Generator, size: int = 256)
 def make_synthetic_store(store_dir: str | os.PathLike, num_episodes: int = 64, episode_length: int = 30,
                          image_size: int = 256, workers: int = 1, seed: int = 0) -> pathlib.Path:
     """Writes a synthetic RLDS ArrayRecord dataset (BridgeData V2 schema) and converts it to a frame store."""
-    from anchorvla_jax.data import convert, rlds
 
     rng = np.random.default_rng(seed)
     store_dir = pathlib.Path(store_dir)
@@ -71,7 +72,6 @@ def make_synthetic_store(store_dir: str | os.PathLike, num_episodes: int = 64, e
 def measure(store: str, mode: str, workers: int, seconds: float, batch_size: int, anchor_mode: str,
             image_backend: str = "pil") -> tuple[float, float]:
     """Returns (samples per wall second, samples per CPU second of this process and its workers)."""
-    from anchorvla_jax.data import pipeline
 
     config = pipeline.PipelineConfig(
         datasets=(pipeline.DatasetSpec(store),), global_batch_size=batch_size, seed=0,

@@ -17,6 +17,8 @@ import os
 import sys
 import time
 
+from anchorvla_jax.data import pipeline
+
 
 def _rss_bytes(pid: int) -> int:
     try:
@@ -56,7 +58,6 @@ def main(argv=None) -> int:
     parser.add_argument("--max_growth", type=float, default=0.10)
     args = parser.parse_args(argv)
 
-    from anchorvla_jax.data import pipeline
 
     config = pipeline.PipelineConfig(datasets=(pipeline.DatasetSpec(args.store),), global_batch_size=args.batch_size,
                                      seed=0, process_index=0, process_count=1, num_threads=args.num_threads,

@@ -141,6 +141,7 @@ def task_list(text: str) -> list[int]:
 
 
 def build_policy(args, env=None):
+    # deferred (here and below): `--help` and argument errors answer before jax and the simulator load
     from anchorvla_jax.evaluation import baselines
     from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
     from anchorvla_jax.inference.policy import PolicyOptions
@@ -184,6 +185,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
         raise ArgumentError("bad arguments:\n  " + "\n  ".join(problems))
     if args.compare:
         return run_compare(args, out)
+    # deferred: the arguments are checked before jax loads
     from anchorvla_jax.evaluation import metrics, rollout, videos
     from anchorvla_jax.training import config as config_lib
 
@@ -251,6 +253,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
 
 
 def run_compare(args, out=sys.stdout) -> dict:
+    # deferred: comparing result files needs no jax
     from anchorvla_jax.evaluation import metrics, videos
 
     results = [json.loads(pathlib.Path(p).read_text()) for p in args.compare]
@@ -265,7 +268,8 @@ def run_compare(args, out=sys.stdout) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from anchorvla_jax.compile_cache import enable_compile_cache  # imports jax: `--help` stays fast without it
+    # deferred: compile_cache imports jax, and `--help` stays fast without it
+    from anchorvla_jax.compile_cache import enable_compile_cache
     from anchorvla_jax.logs import quiet_library_logs
 
     args = parse_args(argv)

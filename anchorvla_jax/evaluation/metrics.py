@@ -16,13 +16,7 @@ import numpy as np
 from anchorvla_jax.sim import tasks as tasks_lib
 
 Z95 = 1.959963984540054
-# Column titles of the paper's Table 1.
-TASK_TITLES = {
-    "widowx_spoon_on_towel": "Spoon on Towel",
-    "widowx_carrot_on_plate": "Carrot on Plate",
-    "widowx_stack_cube": "Stack Cube",
-    "widowx_put_eggplant_in_basket": "Eggplant in Basket",
-}
+TASK_TITLES = tasks_lib.TASK_TITLES  # the Table 1 columns, by task name
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:

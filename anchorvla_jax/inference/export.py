@@ -22,10 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anchorvla_jax.inference.checkpoints import PolicyBundle
+from anchorvla_jax.inference.checkpoints import PolicyBundle, load_training_checkpoint
+from anchorvla_jax.logs import quiet_library_logs
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models.qwen2_5_vl.prompt import ByteTokenizer, HFTokenizer
 from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.training.checkpoint import fingerprint, param_name
 
 FORMAT = "anchorvla_jax.policy"
@@ -128,7 +130,6 @@ def load_exported(directory) -> PolicyBundle:
 
 def _exported_tokenizer(directory: pathlib.Path, experiment_config, meta: dict):
     """The export's own tokenizer (None for the byte tokenizer), checked against the identity it recorded."""
-    from anchorvla_jax.training import prompts as prompts_lib
 
     policy_config = config_lib.policy_config(experiment_config.model)
     recorded = meta.get("tokenizer") or ByteTokenizer(policy_config.vlm.tokens).identity()
@@ -147,8 +148,6 @@ def _exported_tokenizer(directory: pathlib.Path, experiment_config, meta: dict):
 def main(argv=None) -> int:
     import argparse
 
-    from anchorvla_jax.inference.checkpoints import load_training_checkpoint
-    from anchorvla_jax.logs import quiet_library_logs
 
     parser = argparse.ArgumentParser(description="Export a training checkpoint as a portable policy directory "
                                                  "(config, statistics, tokenizer, safetensors parameters).")

@@ -34,6 +34,7 @@ import numpy as np
 
 from anchorvla_jax import anchor_formats
 from anchorvla_jax.data import stats as stats_lib
+from anchorvla_jax.inference import export
 from anchorvla_jax.inference import frames as frames_lib
 from anchorvla_jax.inference.checkpoints import PolicyBundle, load_training_checkpoint
 from anchorvla_jax.inference.frames import ObservationError
@@ -120,13 +121,11 @@ class Policy:
     @classmethod
     def from_pretrained(cls, directory, options: PolicyOptions = PolicyOptions()) -> "Policy":
         """A directory written by `export` (config, statistics, tokenizer, safetensors parameters)."""
-        from anchorvla_jax.inference import export
 
         return cls(export.load_exported(directory), options)
 
     def export(self, directory) -> Any:
         """Writes the portable policy directory that `from_pretrained` reads; returns its path."""
-        from anchorvla_jax.inference import export
 
         return export.export_policy(self.bundle, directory)
 

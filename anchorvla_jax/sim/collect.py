@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from anchorvla_jax import sim
-from anchorvla_jax.sim import controller, env as env_lib, expert, tasks
+from anchorvla_jax.data import rlds
+from anchorvla_jax.sim import controller, expert, tasks
+from anchorvla_jax.sim import env as env_lib
 
 DATASET_NAME = "bridge_sim"
 # Steps kept after the expert has let go and started its retreat (the demonstrations end there
@@ -93,7 +95,6 @@ def rlds_episode(episode: dict, episode_id: int) -> dict:
 def write_dataset(episodes: Sequence[dict], out_dir, split: str = "train", episodes_per_shard: int = 500) -> pathlib.Path:
     """Writes `episodes` (from `collect_episodes`) as `OUT/bridge_sim/1.0.0/`, a TFDS ArrayRecord dataset in the
     BridgeData V2 schema, through the project's one RLDS writer (`data.rlds`, TensorFlow-free)."""
-    from anchorvla_jax.data import rlds
 
     return rlds.write_rlds_dataset(  # refuses an empty list itself
         (rlds_episode(e, i) for i, e in enumerate(episodes)), out_dir, DATASET_NAME, split,

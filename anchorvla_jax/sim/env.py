@@ -126,7 +126,7 @@ RenderFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (geom_xpos,
 def default_render_fn(mj_model: mujoco.MjModel, width: int, height: int) -> RenderFn:
     """SimplerEnv's visual matching (`sim.visual`): the robot and the task's objects drawn by the project's JAX
     ray caster with SimplerEnv's camera of the task's scene, composited over that scene's real photo."""
-    from anchorvla_jax.sim import visual  # imported lazily: physics-only runs do not need it
+    from anchorvla_jax.sim import visual  # deferred: physics-only runs do not need the photos and the ray caster
 
     return visual.make_render_fn(mj_model, width, height)
 
@@ -134,7 +134,7 @@ def default_render_fn(mj_model: mujoco.MjModel, width: int, height: int) -> Rend
 def backend_class(name: str) -> type:
     if resolve_backend(name) == "mjx":
         return MjxBridgeEnv
-    from anchorvla_jax.sim import mujoco_env  # imported lazily: it builds on this module
+    from anchorvla_jax.sim import mujoco_env  # deferred: it builds on this module (an import cycle at the top)
 
     return mujoco_env.MujocoBridgeEnv
 

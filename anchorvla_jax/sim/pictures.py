@@ -16,7 +16,6 @@ import jax
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from anchorvla_jax.evaluation.metrics import TASK_TITLES
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks, visual
 
@@ -73,7 +72,7 @@ def write_pictures(out_dir, image_size: int = 224, episode_ids=(0, 7, 14, 21), s
     for task in task_ids:
         scene_name = tasks.SCENE_OF_TASK[task]
         photo = visual.resize_photo(visual.load_photo(scene_name), image_size, image_size)
-        title = TASK_TITLES[tasks.TASK_NAMES[task]]
+        title = tasks.TASK_TITLES[tasks.TASK_NAMES[task]]
         rows.append(_row([_labelled(photo, f"SimplerEnv photo ({scene_name})"),
                           _labelled(frames[0, task], f"ours, step 0: {title}")]))
         # The episode ends at its step limit (done before step t means frame t is the last one).

@@ -31,6 +31,13 @@ INSTRUCTIONS = (
     "stack the green block on the yellow block",
     "put eggplant into yellow basket",
 )
+# The column titles of the paper's Table 1, by task name.
+TASK_TITLES = {
+    "widowx_spoon_on_towel": "Spoon on Towel",
+    "widowx_carrot_on_plate": "Carrot on Plate",
+    "widowx_stack_cube": "Stack Cube",
+    "widowx_put_eggplant_in_basket": "Eggplant in Basket",
+}
 MAX_EPISODE_STEPS = (60, 60, 60, 120)
 SCENE_OF_TASK = ("flat", "flat", "flat", "sink")
 NUM_TASKS = 4

@@ -41,6 +41,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from anchorvla_jax.data import transforms
+from anchorvla_jax.data.pipeline import PipelineConfig
 from anchorvla_jax.sim import render, scene, tasks
 
 ASSET_DIR = pathlib.Path(__file__).resolve().parent / "assets"
@@ -302,7 +304,6 @@ def load_photo(scene_name: str) -> np.ndarray:
 
 def _default_resize() -> tuple[str, str]:
     """The training pipeline's resize (filter, backend): what the policy applies to a 640x480 frame."""
-    from anchorvla_jax.data.pipeline import PipelineConfig
 
     defaults = PipelineConfig()
     return defaults.resize_filter, defaults.image_backend
@@ -314,7 +315,6 @@ def resize_photo(photo: np.ndarray, width: int, height: int, filter_name: str | 
     evaluation path; a non-square frame takes the same PIL filter)."""
     from PIL import Image
 
-    from anchorvla_jax.data import transforms
 
     default_filter, default_backend = _default_resize()
     filter_name = default_filter if filter_name is None else filter_name

@@ -9,6 +9,7 @@ combination before anything is compiled.
 from __future__ import annotations
 
 import copy
+import inspect
 import json
 import os
 import pathlib
@@ -40,9 +41,9 @@ def base_config() -> ml_collections.ConfigDict:
     # as blocks, the spatial encoder, the decoder with a cached prefix; XLA on other backends)
     m.attention_impl = "auto"
     m.injection = "concat"  # concat | head_cross_attention | decoder_cross_attention
-    m.spatial_encoder_at_inference = True
+    m.spatial_encoder_at_inference = True  # anchor4d: run the spatial encoder at inference (the paper does)
     m.anchor_format = "first_frame"  # first_frame | previous_3 | stride_20
-    m.num_cameras = 1
+    m.num_cameras = 1  # camera views per time step
     m.anchor_cameras = 0  # cameras (the first ones) that get anchor images; 0: every camera
     m.image_size = 224  # image height, and width unless image_width > 0 (both multiples of 28)
     m.image_width = 0  # 0: square images
@@ -50,30 +51,61 @@ def base_config() -> ml_collections.ConfigDict:
     # (`training.prompts.resolve_prompt_length`: the longest instruction of the datasets and the SimplerEnv
     # tasks, rounded up to 16); a set length cuts longer instructions, which train.max_truncated_fraction bounds.
     m.prompt_length = 0
-    m.action_dim = 7
-    m.action_horizon = 5
-    m.state_dim = 7
-    m.mask_padded_actions = False
-    m.action_dim_weights = ml_collections.FieldReference(None, field_type=tuple)
+    m.action_dim = 7  # per-step action: xyz, roll pitch yaw, gripper (12 for xLerobot's joints)
+    m.action_horizon = 5  # actions per chunk (the head denoises the chunk at once)
+    m.state_dim = 7  # proprio state width
+    m.mask_padded_actions = False  # leave chunk steps past an episode's end out of the loss
+    m.action_dim_weights = ml_collections.FieldReference(None, field_type=tuple)  # loss weight per action dim
 
-    m.vlm = ml_collections.ConfigDict(dict(preset="3b", scan=True, remat="full"))
-    m.spatial_encoder = ml_collections.ConfigDict(
-        dict(dim=768, depth=24, num_heads=12, intermediate_layers=(11, 17), trainable="adapters", scan=True, remat="full")
-    )
-    m.fusion = ml_collections.ConfigDict(dict(num_bins=8, pool_mode="masked", use_state=True, hidden_dim=1024, combine_out_dim=2048))
-    m.head = ml_collections.ConfigDict(
-        dict(size="L", depth=0, width=0, num_heads=0, init="torch_default", faithful_bf16_timestep_freqs=True,
-             cross_attention_layers=(), scan=False, remat="none")
-    )
-    m.diffusion = ml_collections.ConfigDict(
-        dict(num_train_timesteps=10, num_inference_steps=10, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-             prediction_type="epsilon", sampler="ddim")
-    )
+    m.vlm = v = ml_collections.ConfigDict()
+    v.preset = "3b"  # Qwen2.5-VL size: 3b (the paper's), or tiny (tests and the embedded default)
+    v.scan = True  # the layers as one lax.scan (one compiled layer) or unrolled
+    v.remat = "full"  # rematerialisation policy (models.layers.REMAT_POLICIES): none, full, dots, save_mlp, ...
+
+    m.spatial_encoder = se = ml_collections.ConfigDict()
+    se.dim = 768  # width of the alternating-attention transformer (Any4D's)
+    se.depth = 24  # its blocks
+    se.num_heads = 12  # its attention heads
+    se.intermediate_layers = (11, 17)  # blocks whose outputs join the last one's in the spatial tokens
+    se.trainable = "adapters"  # adapters (AV: scale token + two projections), all, or none
+    se.scan = True  # the blocks as one lax.scan or unrolled
+    se.remat = "full"  # rematerialisation policy of its blocks
+
+    m.fusion = f = ml_collections.ConfigDict()
+    f.num_bins = 8  # pooled tokens per source (adaptive average pooling into this many bins)
+    f.pool_mode = "masked"  # masked (padding left out of the bins) or reference (AV's, padding averaged in)
+    f.use_state = True  # the proprio state joins the condition
+    f.hidden_dim = 1024  # width of the fusion MLP
+    f.combine_out_dim = 2048  # width of the combined condition before the head's projection
+
+    m.head = h = ml_collections.ConfigDict()
+    h.size = "L"  # ScaleDP size (models.action_head.SIZES: Ti, S, B, L, H): depth, width and heads
+    h.depth = 0  # 0: the size's depth; else this many blocks
+    h.width = 0  # 0: the size's width
+    h.num_heads = 0  # 0: the size's heads
+    h.init = "torch_default"  # torch_default (AV leaves DiT's init out) or adaln_zero (DiT's)
+    h.faithful_bf16_timestep_freqs = True  # the timestep frequencies in bf16 as AV computes them
+    h.cross_attention_layers = ()  # head blocks that cross-attend to the spatial tokens (injection ablation)
+    h.scan = False  # the blocks as one lax.scan or unrolled
+    h.remat = "none"  # rematerialisation policy of its blocks
+
+    m.diffusion = df = ml_collections.ConfigDict()
+    df.num_train_timesteps = 10  # diffusion steps in training (AV: 10)
+    df.num_inference_steps = 10  # denoising steps of a policy call
+    df.beta_schedule = "squaredcos_cap_v2"  # linear, scaled_linear or squaredcos_cap_v2
+    df.clip_sample = True  # clip the denoised sample to [-1, 1]
+    df.prediction_type = "epsilon"  # epsilon, sample or v_prediction
+    df.sampler = "ddim"  # ddim or ddpm
 
     # Pretrained weights. `checkpoint_path` is one of our own checkpoints (a `<workdir>/checkpoints`
     # directory, its latest step, or one `<step>` directory): its parameters, and nothing else, start a
     # new run (fine-tuning from a pre-training run). The others are component checkpoints, converted.
-    c.init = ml_collections.ConfigDict(dict(checkpoint_path="", vlm_path="", scaledp_path="", any4d_path="", mapanything_path=""))
+    c.init = i = ml_collections.ConfigDict()
+    i.checkpoint_path = ""  # one of our checkpoints: its parameters, and nothing else, start the run
+    i.vlm_path = ""  # a Hugging Face Qwen2.5-VL directory (safetensors), converted
+    i.scaledp_path = ""  # a ScaleDP torch checkpoint (DexVLA's), converted
+    i.any4d_path = ""  # an Any4D torch checkpoint for the spatial encoder, converted
+    i.mapanything_path = ""  # a MapAnything safetensors checkpoint for the spatial encoder, converted
     # With checkpoint_path: regexes of parameter paths that keep their fresh initialisation instead of being
     # read (those whose shapes changed, e.g. a new action head); each must match some parameter.
     c.init.fresh_parameters = ()
@@ -83,54 +115,128 @@ def base_config() -> ml_collections.ConfigDict:
     c.tokenizer = ""
 
     c.data = d = ml_collections.ConfigDict()
+    # frame stores to train on: store_dir (data.convert's output), split, mixture weight, dataset name (statistics)
     d.datasets = [dict(store_dir="", split="train", weight=1.0, name="")]
     d.cameras = ("image_0",)  # stored cameras, in the model's camera order (model.num_cameras of them)
-    d.seed = 42
-    d.augment = True
+    d.seed = 42  # seed of the sample order and the augmentations
+    d.augment = True  # colour jitter of the images (the reference's; no crop), and data.hflip
     # Horizontal flips (with data.augment): "off" (the default), "reference" (AV: each image flipped on its own
     # with p = 0.5, actions and state not mirrored) or "mirrored" (the whole sample with p = 0.5, the y, roll
     # and yaw of state and actions negated).
     d.hflip = "off"
-    d.pad_mode = "zeros"
-    d.num_threads = 8
-    d.image_backend = "pil"  # or "opencv": about 1.8x the decode + resize throughput (docs/benchmarks.md)
-    d.worker_count = 0
-    d.prefetch_batches = 4
+    d.pad_mode = "zeros"  # action chunks past an episode's end: zeros or repeat_last
+    d.num_threads = 8  # decode threads per loader process
+    d.image_backend = "pil"  # pil, or opencv: about 1.8x the decode + resize throughput (docs/benchmarks.md)
+    d.worker_count = 0  # grain worker processes; 0: load in the training process
+    d.prefetch_batches = 4  # host batches prepared ahead of the train step
     # Simulated demonstrations made on the fly (the embedded default): collected with the scripted
     # expert into `out_dir` if absent, converted to a frame store, and added to the mixture. backend: the
     # simulator's physics, "auto" (MuJoCo's C engine on a CPU host, else MJX), "mujoco" or "mjx" (sim.env).
-    d.sim_demos = ml_collections.ConfigDict(dict(enabled=False, out_dir="", tasks="all", episodes_per_task=4,
-                                                 image_size=0, weight=1.0, backend="auto"))
+    d.sim_demos = sd = ml_collections.ConfigDict()
+    sd.enabled = False  # collect simulated demonstrations and train on them
+    sd.out_dir = ""  # where the episodes (RLDS) and their frame store go; reused when present
+    sd.tasks = "all"  # all, or comma-separated task names
+    sd.episodes_per_task = 4  # successful expert episodes per task
+    sd.image_size = 0  # camera size of the collected frames; 0: model.image_size
+    sd.weight = 1.0  # sampling weight in the data mixture
+    sd.backend = "auto"  # physics: auto (MuJoCo's C engine on a CPU host, else MJX), mujoco or mjx
 
     c.optimizer = o = ml_collections.ConfigDict()
-    o.learning_rate = 2e-5
-    o.schedule = "constant"
-    o.warmup_fraction = 0.0
-    o.final_lr_fraction = 0.0
-    o.weight_decay = 0.01
-    o.b1, o.b2, o.eps = 0.9, 0.999, 1e-8
-    o.grad_clip_norm = ml_collections.FieldReference(None, field_type=float)
+    o.learning_rate = 2e-5  # peak learning rate (AdamW)
+    o.schedule = "constant"  # constant or cosine (after the warm-up)
+    o.warmup_fraction = 0.0  # linear warm-up over this fraction of train.total_steps
+    o.final_lr_fraction = 0.0  # cosine: the last step's rate as a fraction of the peak
+    o.weight_decay = 0.01  # AdamW's decoupled weight decay
+    o.b1, o.b2, o.eps = 0.9, 0.999, 1e-8  # Adam's moment decays and epsilon
+    o.grad_clip_norm = ml_collections.FieldReference(None, field_type=float)  # global-norm clip; None: no clip
     o.mu_dtype = "float32"  # "bfloat16": AdamW's first moment in bf16, half its memory (one-card runs)
     o.frozen = ()  # extra regexes (the SE's own freezing follows model.spatial_encoder.trainable)
-    o.unfrozen = ()
+    o.unfrozen = ()  # regexes of parameters trained although a rule above freezes them
 
     c.train = t = ml_collections.ConfigDict()
-    t.workdir = "runs/default"
-    t.total_steps = 30_000
-    t.global_batch_size = 512
-    t.grad_accum_steps = 1
-    t.log_every = 10
-    t.checkpoint_every = 1000
-    t.keep_checkpoints = 3
-    t.async_checkpoints = True
+    t.workdir = "runs/default"  # checkpoints, metrics, logs; a rerun resumes from here
+    t.total_steps = 30_000  # optimizer steps
+    t.global_batch_size = 512  # samples per step over all devices and processes
+    t.grad_accum_steps = 1  # micro-batches per step (the batch is split, the gradients summed)
+    t.log_every = 10  # steps between metrics records (and between copies of step results to the host)
+    t.checkpoint_every = 1000  # steps between checkpoints
+    t.keep_checkpoints = 3  # checkpoints kept (older ones are deleted)
+    t.async_checkpoints = True  # write checkpoints while training goes on
     t.nan_policy = "stop"  # stop | skip
     t.max_truncated_fraction = 0.01  # stop when more of the samples so far had their instruction cut
-    t.seed = 0
-    t.progress_bar = True
-    t.tensorboard = True
+    t.seed = 0  # seed of the initialisation and the diffusion noise
+    t.progress_bar = True  # a tqdm bar on the console
+    t.tensorboard = True  # TensorBoard event files beside metrics.jsonl
 
-    c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, tensor=1))
+    c.mesh = mesh = ml_collections.ConfigDict()
+    mesh.data = -1  # data-parallel axis size; -1: the devices left over by the other axes
+    mesh.fsdp = 1  # axis over which parameters and optimizer state are sharded (FSDP)
+    mesh.tensor = 1  # tensor-parallel axis
     return c
+
+
+_ALIAS = re.compile(r"^\s*(\w+(?:\.\w+)*) = (\w+) = ml_collections\.ConfigDict\(")
+_ASSIGN = re.compile(r"^\s*(\w+(?:\.\w+)+(?:, \w+(?:\.\w+)+)*) = ")
+
+
+def key_meanings() -> dict[str, str]:
+    """{dotted key: its meaning}: the comment beside or above each key's line in `base_config`, which is where every
+    key is declared, with its default and its meaning, once."""
+    lines = inspect.getsource(base_config).splitlines()
+    aliases = {"c": ""}
+    meanings, above = {}, []
+    for line in lines:
+        stripped = line.strip()
+        if stripped.startswith("#"):
+            above.append(stripped.lstrip("# ").strip())
+            continue
+        code, _, comment = line.partition("  # ")
+        alias = _ALIAS.match(code)
+        if alias:
+            target, name = alias.groups()
+            head, _, attr = target.partition(".")
+            aliases[name] = ".".join(p for p in (aliases.get(head, head), attr) if p)
+        assign = _ASSIGN.match(code)
+        if assign and not alias:
+            for target in assign.group(1).split(", "):
+                head, _, attr = target.partition(".")
+                if head in aliases:
+                    key = ".".join(p for p in (aliases[head], attr) if p)
+                    meanings[key] = " ".join(above + [comment.strip()]).strip()
+        above = []
+    return meanings
+
+
+def describe_keys(c: ml_collections.ConfigDict) -> list[tuple[str, str, str, str]]:
+    """(key, type, value, meaning) for every leaf of `c`, sorted: what `train.py --keys` prints."""
+    meanings = key_meanings()
+    rows = []
+
+    def walk(d, prefix):
+        for name in d.keys():
+            key = f"{prefix}{name}"
+            value = d[name]
+            if isinstance(value, ml_collections.ConfigDict):
+                walk(value, key + ".")
+                continue
+            field = d.get_ref(name) if hasattr(d, "get_ref") else None
+            kind = getattr(field, "get_type", lambda: type(value))() if field is not None else type(value)
+            rows.append((key, getattr(kind, "__name__", str(kind)), repr(value), meanings.get(key, "")))
+
+    walk(c, "")
+    return rows
+
+
+def format_keys(c: ml_collections.ConfigDict) -> str:
+    rows = describe_keys(c)
+    width = max(len(r[0]) for r in rows)
+    kind_width = max(len(r[1]) for r in rows)
+    out = []
+    for key, kind, value, meaning in rows:
+        out.append(f"{key:<{width}}  {kind:<{kind_width}}  {value}")
+        if meaning:
+            out.append(f"{'':<{width}}  {'':<{kind_width}}  {meaning}")
+    return "\n".join(out)
 
 
 def use_tiny_sizes(m: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

@@ -30,6 +30,9 @@ import ml_collections
 from anchorvla_jax.models.policy import PolicyConfig
 from anchorvla_jax.models.policy_inputs import PromptBuilder, derive_prompt_length
 from anchorvla_jax.models.qwen2_5_vl import prompt as qprompt
+from anchorvla_jax.sim.tasks import INSTRUCTIONS
+from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training.checkpoint import read_meta, resolve_checkpoint_dir
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +52,6 @@ def tokenizer_for(config: ml_collections.ConfigDict, checkpoint_dir: str | os.Pa
     """The tokenizer of a run (see the module docstring). `checkpoint_dir` (a checkpoints/<step> directory):
     the tokenizer recorded by that checkpoint, checked. `override`: "byte" or a directory to use instead of
     the configured or recorded one (it is still checked against a checkpoint's record)."""
-    from anchorvla_jax.training import config as config_lib
 
     policy = config_lib.policy_config(config.model)
     if checkpoint_dir is not None:
@@ -122,7 +124,6 @@ def _stamp(path: pathlib.Path) -> tuple:
 
 def recorded_tokenizer(step_dir: pathlib.Path, policy: PolicyConfig) -> dict:
     """The tokenizer identity a checkpoint recorded (the byte tokenizer's for checkpoints older than the record)."""
-    from anchorvla_jax.training.checkpoint import read_meta
 
     meta, _ = read_meta(step_dir)
     return meta.get("tokenizer") or qprompt.ByteTokenizer(policy.vlm.tokens).identity()
@@ -153,7 +154,6 @@ def resolve_prompt_length(config: ml_collections.ConfigDict, policy: PolicyConfi
     up to a multiple of 16; it is written into `config` so that checkpoints carry it. A set length is kept."""
     if config.model.prompt_length:
         return policy
-    from anchorvla_jax.sim.tasks import INSTRUCTIONS
 
     texts = sorted(set(instructions) | set(INSTRUCTIONS))
     length = derive_prompt_length(policy, tokenizer, texts)
@@ -168,7 +168,6 @@ def policy_and_prompts(config: ml_collections.ConfigDict,
                        instructions: Iterable[str] = ()) -> tuple[PolicyConfig, PromptBuilder]:
     """The model config (prompt length resolved) and its prompt builder through the configured tokenizer: what
     benchmarks and tools that build prompts outside training use."""
-    from anchorvla_jax.training import config as config_lib
 
     tokenizer = tokenizer_for(config)
     policy = resolve_prompt_length(config, config_lib.policy_config(config.model), tokenizer, instructions)
@@ -208,7 +207,6 @@ class PromptTruncationError(RuntimeError):
 
 
 def _step_dir(path: str | os.PathLike) -> pathlib.Path:
-    from anchorvla_jax.training.checkpoint import resolve_checkpoint_dir
 
     return resolve_checkpoint_dir(path)
 

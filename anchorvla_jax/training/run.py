@@ -11,9 +11,12 @@ import jax
 import ml_collections
 
 from anchorvla_jax.compile_cache import enable_compile_cache
+from anchorvla_jax.data import convert as convert_lib
 from anchorvla_jax.logs import quiet_library_logs
+from anchorvla_jax.sim import collect
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import distributed, loop, setup
+from anchorvla_jax.training.plots import plot_curves
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +28,6 @@ def prepare_sim_demos(c: ml_collections.ConfigDict) -> dict:
     Both are caches of the config: demonstrations collected with other settings (`collect_settings.json` beside
     them) are collected again, and a store whose demonstrations changed is rebuilt (`data.convert` names the
     change); a moved run directory keeps both (the store is identified by content, not by path)."""
-    from anchorvla_jax.data import convert as convert_lib
 
     s = c.data.sim_demos
     root = pathlib.Path(s.out_dir or os.path.join(c.train.workdir, "sim_demos")).absolute()
@@ -41,7 +43,6 @@ def prepare_sim_demos(c: ml_collections.ConfigDict) -> dict:
                         rlds_dir, settings_path.read_text().strip(), settings)
             version_dirs = []
         if not version_dirs:
-            from anchorvla_jax.sim import collect
 
             log.info("collecting %d expert demonstrations per task into %s", s.episodes_per_task, rlds_dir)
             args = ["--tasks", s.tasks, "--episodes", str(s.episodes_per_task), "--out", str(rlds_dir),
@@ -99,7 +100,6 @@ def _train(c: ml_collections.ConfigDict) -> dict:
     summary = loop.run(train_setup, loop_cfg)
     if jax.process_index() == 0:
         (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
-        from anchorvla_jax.training.plots import plot_curves
 
         png = plot_curves(workdir / "metrics.jsonl", workdir / "loss.png", title=f"{workdir.name}: diffusion loss")
         if png is not None:

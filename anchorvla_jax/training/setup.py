@@ -12,6 +12,9 @@ import jax
 import ml_collections
 import numpy as np
 
+from anchorvla_jax.data.pipeline import DatasetSpec, PipelineConfig, dataset_statistics, make_iterator
+from anchorvla_jax.data.store import FrameStore
+from anchorvla_jax.data.transforms import ImageAugmentConfig
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models.policy_inputs import PromptBuilder, model_batch
 from anchorvla_jax.training import checkpoint as ckpt_lib
@@ -20,6 +23,8 @@ from anchorvla_jax.training import optimizer as opt
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.training import sharding
 from anchorvla_jax.training.loop import LoopConfig, TrainSetup
+from anchorvla_jax.weights import any4d, scaledp
+from anchorvla_jax.weights import qwen2_5_vl as qw
 
 log = logging.getLogger(__name__)
 
@@ -36,8 +41,6 @@ def loop_config(c: ml_collections.ConfigDict) -> LoopConfig:
 def pipeline_config(c: ml_collections.ConfigDict, extra_datasets: list[dict] = (), batch_rows=None):
     """The data pipeline's config from `config.data` and `config.model` (image size, horizon, anchors);
     `batch_rows`: the rows of each global batch this process loads (`sharding.process_batch_rows`)."""
-    from anchorvla_jax.data.pipeline import DatasetSpec, PipelineConfig
-    from anchorvla_jax.data.transforms import ImageAugmentConfig
 
     d, m = c.data, c.model
     specs = [DatasetSpec(**dict(ds)) for ds in d.datasets if ds["store_dir"]]
@@ -63,12 +66,10 @@ def load_pretrained_into(params: Any, c: ml_collections.ConfigDict, policy: P.Po
         return restored
     params = dict(params)
     if c.init.vlm_path:
-        from anchorvla_jax.weights import qwen2_5_vl as qw
 
         params["vlm"] = qw.hf_to_flax(qw.read_safetensors(c.init.vlm_path), policy.vlm, where=c.init.vlm_path)
         log.info("loaded Qwen2.5-VL from %s", c.init.vlm_path)
     if c.init.scaledp_path:
-        from anchorvla_jax.weights import scaledp
 
         head, adapter, report = scaledp.convert_checkpoint(c.init.scaledp_path, policy.head, policy.fusion)
         params["head"] = head
@@ -76,7 +77,6 @@ def load_pretrained_into(params: Any, c: ml_collections.ConfigDict, policy: P.Po
             params["adapter"] = adapter
         log.info("ScaleDP from %s: %s", c.init.scaledp_path, report.summary())
     if "spatial_encoder" in params and (c.init.any4d_path or c.init.mapanything_path):
-        from anchorvla_jax.weights import any4d
 
         if c.init.any4d_path:
             se, report = any4d.convert_any4d_checkpoint(c.init.any4d_path, policy.spatial_encoder)
@@ -111,7 +111,6 @@ def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
     tx = opt.make_optimizer(config_lib.optimizer_config(c), labels, decay=opt.decay_mask(boxed))
 
     if batches is None:
-        from anchorvla_jax.data.pipeline import dataset_statistics, make_iterator
 
         pipe = pipeline_config(c, extra_datasets, sharding.process_batch_rows(mesh, c.train.global_batch_size))
         pipe.validate()
@@ -155,7 +154,6 @@ def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
 
 def _store_instructions(c: ml_collections.ConfigDict, extra_datasets: list[dict]) -> list[str]:
     """The distinct instructions of every frame store the run trains on."""
-    from anchorvla_jax.data.store import FrameStore
 
     specs = [ds for ds in c.data.datasets if ds["store_dir"]] + list(extra_datasets)
     return sorted({text for ds in specs for text in FrameStore(ds["store_dir"], ds.get("split", "train")).sample_instructions()})

@@ -1,12 +1,12 @@
 """Parameter counts of a policy, per component, without allocating a single weight.
 
-    python -m anchorvla_jax.models.summary --config configs/bridge_anchor4d.py [--config.model.head.size=H ...]
-    python -m anchorvla_jax.models.summary --config configs/bridge_anchor4d.py --json
+    python -m anchorvla_jax.training.summary --config configs/bridge_anchor4d.py [--config.model.head.size=H ...]
+    python -m anchorvla_jax.training.summary --config configs/bridge_anchor4d.py --json
 
 The parameter tree comes from `jax.eval_shape` of the policy's `init` (`policy.abstract_params`), so the full-size
 model is counted on any laptop; trainable counts follow the config's freezing (the spatial encoder's own rule and
-`optimizer.frozen` / `optimizer.unfrozen`). This file is a command-line tool: it reads an experiment config file,
-which is why it imports the training config lazily (the model modules themselves never import training code).
+`optimizer.frozen` / `optimizer.unfrozen`). It reads an experiment config file and the optimizer's freezing rule,
+so it lives in `training`, above the model code it counts.
 """
 
 from __future__ import annotations
@@ -15,8 +15,13 @@ import json
 import sys
 from typing import Any
 
+from absl import app, flags
+from ml_collections import config_flags
+
 from anchorvla_jax.models import layers
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.training import config as config_lib
+from anchorvla_jax.training import optimizer as opt
 
 # (row name, path into the parameter tree)
 COMPONENTS = (
@@ -38,8 +43,6 @@ def _subtree(tree: Any, path: tuple[str, ...]) -> Any:
 
 def summarize(policy: P.PolicyConfig, frozen: tuple[str, ...] = (), unfrozen: tuple[str, ...] = ()) -> dict[str, dict[str, int]]:
     """{component: {"total": n, "trainable": n}} plus "vlm", "head_with_adapter", "other" and "total" rows."""
-    from anchorvla_jax.training import optimizer as opt  # labels use the optimizer's own rule
-
     params = P.abstract_params(P.AnchorVLA4D(policy), boxed=False)
     base_frozen, base_unfrozen = P.frozen_parameter_patterns(policy)
     labels = opt.trainable_labels(params, base_frozen + tuple(frozen), base_unfrozen + tuple(unfrozen))
@@ -82,9 +85,6 @@ def format_table(rows: dict[str, dict[str, int]], title: str = "") -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from absl import app, flags
-    from ml_collections import config_flags
-
     argv = sys.argv if argv is None else argv
     flag_values = flags.FlagValues()
     config_flag = config_flags.DEFINE_config_file("config", None, "experiment config file (configs/*.py)",
@@ -93,8 +93,6 @@ def main(argv: list[str] | None = None) -> None:
     flag_values(argv)
     if config_flag.value is None:
         raise app.UsageError("--config is required, e.g. --config configs/bridge_anchor4d.py")
-    from anchorvla_jax.training import config as config_lib
-
     c = config_flag.value
     policy = config_lib.validate(c)
     rows = summarize(policy, tuple(c.optimizer.frozen), tuple(c.optimizer.unfrozen))
