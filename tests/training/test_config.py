@@ -157,3 +157,27 @@ def test_build_rejects_a_batch_the_mesh_cannot_split(tmp_root, store_dir):
 
     with pytest.raises(ValueError, match="does not match"):
         setup.build(_tiny.tiny_config(str(tmp_root / "mesh2"), store_dir, **{"mesh.data": 2, "mesh.fsdp": jax.device_count()}))
+
+
+def _leaf_keys(c, prefix=""):
+    for name in c.keys():
+        value = c[name]
+        if hasattr(value, "keys") and not isinstance(value, dict):
+            yield from _leaf_keys(value, f"{prefix}{name}.")
+        else:
+            yield f"{prefix}{name}"
+
+
+def test_train_keys_lists_every_key_with_its_meaning():
+    """`python train.py --keys` (issue 22): every key of the base config, its type and value, and the meaning its
+    declaration in `base_config` gives (a key declared without one fails here)."""
+    keys = sorted(_leaf_keys(config_lib.base_config()))
+    assert len(keys) > 90
+    meanings = config_lib.key_meanings()
+    assert not [k for k in keys if not meanings.get(k)], "keys declared without a meaning in base_config"
+    listing = subprocess.run([sys.executable, "train.py", "--keys", "--config", "configs/sim_tiny.py"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=120, check=True).stdout.splitlines()
+    listed = {line.split()[0]: line.split()[1:] for line in listing if line and not line.startswith(" ")}
+    assert sorted(listed) == keys
+    assert listed["model.image_size"] == ["int", "56"]  # the file's value, not the default (224)
+    assert meanings["train.nan_policy"] in "\n".join(listing)
