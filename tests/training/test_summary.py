@@ -1,4 +1,4 @@
-"""`python -m anchorvla_jax.models.summary`: per-component parameter counts of the full model, without allocation."""
+"""`python -m anchorvla_jax.training.summary`: per-component parameter counts of the full model, without allocation."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 def test_full_anchor4d_counts_match_the_paper_within_1_percent():
     result = subprocess.run(
-        [sys.executable, "-m", "anchorvla_jax.models.summary", "--config", "configs/bridge_anchor4d.py", "--json"],
+        [sys.executable, "-m", "anchorvla_jax.training.summary", "--config", "configs/bridge_anchor4d.py", "--json"],
         capture_output=True, text=True, cwd=ROOT, timeout=600, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
     assert result.returncode == 0, result.stderr[-3000:]
     rows = json.loads(result.stdout)
@@ -28,7 +28,7 @@ def test_full_anchor4d_counts_match_the_paper_within_1_percent():
 
 def test_table_output_and_overrides():
     result = subprocess.run(
-        [sys.executable, "-m", "anchorvla_jax.models.summary", "--config", "configs/bridge_vanilla.py",
+        [sys.executable, "-m", "anchorvla_jax.training.summary", "--config", "configs/bridge_vanilla.py",
          "--config.model.head.size=B"],
         capture_output=True, text=True, cwd=ROOT, timeout=600, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
     assert result.returncode == 0, result.stderr[-3000:]
