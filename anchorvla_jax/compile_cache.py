@@ -3,7 +3,9 @@ configuration reads its compiled programs from disk instead of compiling them ag
 
 The directory is `$ANCHORVLA_COMPILE_CACHE` when set ("off" turns the cache off), else
 `~/.cache/anchorvla_jax/xla`. A cache directory already set in this process (by a test or a caller's own
-`jax.config.update`) is kept. Programs that compile in under a second are not written (JAX's threshold).
+`jax.config.update`) is kept. Every program is written, however fast it compiles: on a CPU host the many small
+programs (the simulator's bookkeeping, the renderer's pieces) are most of a start-up, and JAX's default threshold
+(one second) kept them out.
 """
 
 from __future__ import annotations
@@ -36,4 +38,5 @@ def enable_compile_cache() -> pathlib.Path | None:
                     error, ENV)
         return None
     jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return directory
