@@ -254,7 +254,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
 
 def run_compare(args, out=sys.stdout) -> dict:
     # deferred: comparing result files needs no jax
-    from anchorvla_jax.evaluation import metrics, videos
+    from anchorvla_jax.evaluation import charts, metrics
 
     results = [json.loads(pathlib.Path(p).read_text()) for p in args.compare]
     labels = [r.get("settings", {}).get("label") or pathlib.Path(p).stem for r, p in zip(results, args.compare)]
@@ -262,7 +262,7 @@ def run_compare(args, out=sys.stdout) -> dict:
         print(metrics.format_table(r["summary"], label), file=out)
         print("", file=out)
     target = args.output if args.output and args.output.endswith(".png") else "compare.png"
-    path = videos.comparison_plot(results, labels, target)
+    path = charts.comparison_plot(results, labels, target)
     print(f"wrote {path}", file=out)
     return {"plot": str(path), "labels": labels}
 

@@ -1,5 +1,5 @@
-"""Episode videos (GIF, Pillow), per-task contact sheets (PNG) and the success-per-task comparison plot
-(PNG), all drawn with Pillow (matplotlib / imageio are not dependencies of the project)."""
+"""Episode videos (GIF) and per-task contact sheets (PNG) of rendered frames, drawn with Pillow (frames in, frames
+out); the charts of results are in `evaluation.charts`."""
 
 from __future__ import annotations
 
@@ -96,54 +96,3 @@ def write_videos(episodes: Sequence[dict], frames: Sequence[np.ndarray | None], 
         written.append(write_contact_sheet(task, [episodes[i] for i in indices], [frames[i] for i in indices],
                                            video_dir / f"{task}_contact_sheet.png"))
     return written
-
-
-def comparison_plot(results: Sequence[dict], labels: Sequence[str], path) -> pathlib.Path:
-    """Grouped bars: success per task (and Average) for several result JSONs, with the 95% intervals."""
-    tasks = []
-    for r in results:
-        for t in r["summary"]["tasks"]:
-            if t not in tasks:
-                tasks.append(t)
-    groups = tasks + ["average"]
-    palette = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-               (227, 119, 194), (127, 127, 127)]
-    n = len(results)
-    bar_w, gap, left, top, plot_h = 22, 26, 60, 40, 300
-    group_w = n * bar_w + gap
-    width = left + len(groups) * group_w + 20
-    legend_h = 18 * n + 10
-    height = top + plot_h + 50 + legend_h
-    image = Image.new("RGB", (width, height), (255, 255, 255))
-    draw = ImageDraw.Draw(image)
-    font = _font()
-    draw.text((left, 10), "Success per task (95% Wilson interval)", fill=(0, 0, 0), font=font)
-    y0 = top + plot_h
-    for pct in range(0, 101, 20):
-        y = y0 - plot_h * pct / 100
-        draw.line([left - 4, y, width - 10, y], fill=(225, 225, 225))
-        draw.text((10, y - 6), f"{pct}%", fill=(0, 0, 0), font=font)
-    for g, name in enumerate(groups):
-        gx = left + g * group_w + gap // 2
-        for i, r in enumerate(results):
-            block = r["summary"]["average"] if name == "average" else r["summary"]["tasks"].get(name)
-            if block is None:
-                continue
-            x = gx + i * bar_w
-            rate = block["success_rate"]
-            draw.rectangle([x, y0 - plot_h * rate, x + bar_w - 3, y0], fill=palette[i % len(palette)])
-            lo, hi = block["ci95"]
-            cx = x + (bar_w - 3) / 2
-            draw.line([cx, y0 - plot_h * hi, cx, y0 - plot_h * lo], fill=(0, 0, 0))
-            draw.text((x, y0 - plot_h * rate - 12), f"{100 * rate:.0f}", fill=(0, 0, 0), font=font)
-        title = "Average" if name == "average" else TASK_TITLES.get(name, name)
-        draw.text((gx, y0 + 6), title[:16], fill=(0, 0, 0), font=font)
-    draw.line([left - 4, y0, width - 10, y0], fill=(0, 0, 0))
-    for i, label in enumerate(labels):
-        y = y0 + 36 + 18 * i
-        draw.rectangle([left, y, left + 12, y + 12], fill=palette[i % len(palette)])
-        draw.text((left + 18, y), label, fill=(0, 0, 0), font=font)
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    image.save(path)
-    return path
