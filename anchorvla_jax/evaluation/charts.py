@@ -5,13 +5,11 @@ from __future__ import annotations
 import pathlib
 from typing import Sequence
 
-import matplotlib
+import numpy as np
+# A Figure made directly (not through pyplot) draws with Agg into files and leaves the caller's backend alone.
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # files only
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
-import numpy as np  # noqa: E402
-
-from anchorvla_jax.evaluation.metrics import TASK_TITLES  # noqa: E402
+from anchorvla_jax.evaluation.metrics import TASK_TITLES
 
 
 def comparison_plot(results: Sequence[dict], labels: Sequence[str], path) -> pathlib.Path:
@@ -24,33 +22,33 @@ def comparison_plot(results: Sequence[dict], labels: Sequence[str], path) -> pat
                 tasks.append(t)
     groups = tasks + ["average"]
     width = 0.8 / max(len(results), 1)
-    figure, axes = plt.subplots(figsize=(max(6.4, 1.6 * len(groups)), 4.0), dpi=100)
-    try:
-        for i, (r, label) in enumerate(zip(results, labels)):
-            xs, rates, lows, highs = [], [], [], []
-            for g, name in enumerate(groups):
-                block = r["summary"]["average"] if name == "average" else r["summary"]["tasks"].get(name)
-                if block is None:
-                    continue
-                lo, hi = block["ci95"]
-                xs.append(g + (i - (len(results) - 1) / 2) * width)
-                rates.append(100 * block["success_rate"])
-                lows.append(100 * (block["success_rate"] - lo))
-                highs.append(100 * (hi - block["success_rate"]))
-            bars = axes.bar(xs, rates, width * 0.92, yerr=np.array([lows, highs]), capsize=3, label=label)
-            axes.bar_label(bars, labels=[f"{v:.0f}" for v in rates], label_type="center", color="white", fontsize=8)
-        axes.set_xticks(range(len(groups)))
-        axes.set_xticklabels(["Average" if g == "average" else TASK_TITLES.get(g, g) for g in groups])
-        axes.set_ylim(0, 105)
-        axes.set_ylabel("success (%)")
-        axes.set_title("Success per task (95% Wilson interval)")
-        axes.grid(True, axis="y", color="0.9")
-        axes.set_axisbelow(True)
-        axes.legend(frameon=False, fontsize=8)
-        figure.tight_layout()
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        figure.savefig(path)
-    finally:
-        plt.close(figure)
+    figure = Figure(figsize=(max(6.4, 1.6 * len(groups)), 4.0), dpi=100)
+    axes = figure.add_subplot()
+    for i, (r, label) in enumerate(zip(results, labels)):
+        xs, rates, lows, highs = [], [], [], []
+        for g, name in enumerate(groups):
+            block = r["summary"]["average"] if name == "average" else r["summary"]["tasks"].get(name)
+            if block is None:
+                continue
+            lo, hi = block["ci95"]
+            xs.append(g + (i - (len(results) - 1) / 2) * width)
+            rates.append(100 * block["success_rate"])
+            lows.append(100 * (block["success_rate"] - lo))
+            highs.append(100 * (hi - block["success_rate"]))
+        axes.bar(xs, rates, width * 0.92, yerr=np.array([lows, highs]), capsize=3, label=label)
+        for x, rate in zip(xs, rates):  # the rate at the bar's foot, clear of its interval
+            axes.text(x, 1.0, f"{rate:.0f}", ha="center", va="bottom", fontsize=8,
+                      color="white" if rate >= 6 else "black")
+    axes.set_xticks(range(len(groups)))
+    axes.set_xticklabels(["Average" if g == "average" else TASK_TITLES.get(g, g) for g in groups])
+    axes.set_ylim(0, 105)
+    axes.set_ylabel("success (%)")
+    axes.set_title("Success per task (95% Wilson interval)")
+    axes.grid(True, axis="y", color="0.9")
+    axes.set_axisbelow(True)
+    axes.legend(frameon=False, fontsize=8)
+    figure.tight_layout()
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path)
     return path

@@ -6,10 +6,8 @@ import json
 import math
 import pathlib
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only: a training host has no display
-import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
+# A Figure made directly (not through pyplot) draws with Agg into files and leaves the caller's backend alone.
+from matplotlib.figure import Figure
 
 
 def read_metrics(path: str | pathlib.Path) -> list[dict]:
@@ -44,23 +42,21 @@ def plot_curves(metrics_path: str | pathlib.Path, out_path: str | pathlib.Path, 
     series = curve_series(metrics_path, keys, log_y)
     if not series:
         return None
-    figure, axes = plt.subplots(figsize=(6.4, 3.6), dpi=100)
-    try:
-        for key, points in series.items():
-            steps, values = zip(*points)
-            axes.plot(steps, values, marker="o" if len(points) == 1 else None, linewidth=1.5,
-                      label=f"{key} (last {values[-1]:.4g})")
-        if log_y:
-            axes.set_yscale("log")
-        axes.set_xlabel("step")
-        axes.grid(True, which="both", color="0.9")
-        axes.legend(loc="upper right", frameon=False)
-        if title:
-            axes.set_title(title)
-        figure.tight_layout()
-        out_path = pathlib.Path(out_path)
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        figure.savefig(out_path)
-    finally:
-        plt.close(figure)
+    figure = Figure(figsize=(6.4, 3.6), dpi=100)
+    axes = figure.add_subplot()
+    for key, points in series.items():
+        steps, values = zip(*points)
+        axes.plot(steps, values, marker="o" if len(points) == 1 else None, linewidth=1.5,
+                  label=f"{key} (last {values[-1]:.4g})")
+    if log_y:
+        axes.set_yscale("log")
+    axes.set_xlabel("step")
+    axes.grid(True, which="both", color="0.9")
+    axes.legend(loc="upper right", frameon=False)
+    if title:
+        axes.set_title(title)
+    figure.tight_layout()
+    out_path = pathlib.Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out_path)
     return out_path
