@@ -15,11 +15,13 @@ import asyncio
 import logging
 from typing import Sequence
 
+from anchorvla_jax.arguments import ArgumentParser
+
 log = logging.getLogger("anchorvla_jax.serve")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="a training workdir, its checkpoints/ dir or a checkpoints/<step>/ dir")
     source.add_argument("--pretrained", help="a policy directory written by Policy.export")

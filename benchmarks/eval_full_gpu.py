@@ -33,6 +33,7 @@ from anchorvla_jax.inference.policy import Policy, PolicyOptions
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
+from anchorvla_jax.arguments import ArgumentParser
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 
@@ -61,7 +62,7 @@ def warm_up(env, runtime, batch_size: int) -> float:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=24)
     parser.add_argument("--max-steps", type=int, default=120)
     parser.add_argument("--image-size", type=int, default=224)

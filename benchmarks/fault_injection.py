@@ -30,6 +30,8 @@ import tempfile
 import time
 import traceback
 
+from anchorvla_jax.arguments import ArgumentParser
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "training"))
 sys.path.insert(0, str(ROOT / "tests" / "data"))
@@ -724,7 +726,7 @@ def print_table(rows: list[dict]) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--kills", type=int, default=20, help="random kill times per loop")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="working directory (default: a temporary one, removed)")

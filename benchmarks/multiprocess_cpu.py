@@ -25,7 +25,6 @@ fails.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
@@ -43,6 +42,7 @@ import numpy as np  # noqa: E402
 import _harness  # noqa: E402  (sets this process's XLA compile cache: shared with every run below)
 import _tiny  # noqa: E402
 from _harness import MESH_8, entry_command, subprocess_env  # noqa: E402
+from anchorvla_jax.arguments import ArgumentParser  # noqa: E402
 
 LOSS_TOLERANCE = 1e-6
 
@@ -71,7 +71,7 @@ def frames(path_pattern: pathlib.Path, processes: int) -> list[list[list[int]]]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=8, help="even; at least one epoch (6 steps)")
     parser.add_argument("--out", help="work directory (default: a temporary one, removed unless --keep)")
     parser.add_argument("--keep", action="store_true")

@@ -18,7 +18,6 @@ its weights, and report how far their chunks are from the first one's for the sa
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -35,6 +34,8 @@ from anchorvla_jax.training.metrics import xla_cost
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import trace_summary  # noqa: E402  (benchmarks/, beside this script)
+
+from anchorvla_jax.arguments import ArgumentParser
 
 
 INFERENCE_OPTIONS = config_lib.INFERENCE_LAYOUTS + ("unroll",)  # and the DDIM loop unrolled
@@ -231,7 +232,7 @@ def _time_call(act, args, iters, extra=()):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser()
+    parser = ArgumentParser()
     parser.add_argument("--variants", default="anchor4d,anchor",
                         help="comma-separated variants, each optionally ':unscanned' or ':unrolled' and '+' options "
                              f"({', '.join(INFERENCE_OPTIONS)}), for example anchor4d:unrolled or anchor4d+flash+unscan")

@@ -18,7 +18,6 @@ full model and its float32 reference do not fit 24 GB together).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
 import json
@@ -37,6 +36,7 @@ from anchorvla_jax.models import qwen2_5_vl as q
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.weights import qwen2_5_vl as qw
+from anchorvla_jax.arguments import ArgumentParser
 
 
 def median_ms(fn, warmup=3, iters=20):
@@ -71,7 +71,7 @@ def time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, iters, wa
 
 
 def main():
-    parser = argparse.ArgumentParser()
+    parser = ArgumentParser()
     parser.add_argument("--out", default=None)
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)

@@ -35,6 +35,7 @@ from anchorvla_jax.inference.policy import Policy, PolicyOptions  # noqa: E402
 from anchorvla_jax.serving.client import PolicyClient  # noqa: E402
 from anchorvla_jax.serving.server import PolicyServer  # noqa: E402
 from anchorvla_jax.training import config as config_lib  # noqa: E402
+from anchorvla_jax.arguments import ArgumentParser  # noqa: E402
 
 INPUTS = {
     # name: (config file, camera frame (height, width), actions run per call)
@@ -117,7 +118,7 @@ def time_clients(server: PolicyServer, policy: Policy, frame_shape, clients: int
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", default="bridge,xlerobot", help="comma-separated: bridge, xlerobot")
     parser.add_argument("--calls", type=int, default=30, help="timed calls per row (per client)")
     parser.add_argument("--clients", type=int, default=8)

@@ -31,6 +31,8 @@ import re
 import time
 from typing import Any, Callable, Iterable
 
+from anchorvla_jax.arguments import ArgumentParser
+
 DERIVED_LINES = re.compile(r"XLA Ops|XLA Modules|Steps|TensorFlow|Framework|Source code|Launch Stats|python", re.I)
 ANNOTATION_PREFIX = "profiled_call_"
 
@@ -319,7 +321,7 @@ def backend_patterns() -> dict:
 
 
 def main(argv: Iterable[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("trace", help="a jax.profiler log directory or a *.trace.json.gz file")
     parser.add_argument("--out", default=None, help="output stem (default: next to the trace, 'profile')")
     parser.add_argument("--title", default="profile")

@@ -50,6 +50,8 @@ from anchorvla_jax.training.train_step import guarded_update
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import trace_summary  # noqa: E402  (benchmarks/, beside this script)
 
+from anchorvla_jax.arguments import ArgumentParser
+
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 GIB = 1024**3
 
@@ -245,7 +247,7 @@ def predict_largest_fit(runs: list[dict], multiple: int, safety: float = 0.97) -
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", default="32,16,8")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per batch size (after 2 warm-up steps)")
     parser.add_argument("--deadline-s", type=float, default=1e9)

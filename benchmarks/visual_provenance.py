@@ -16,6 +16,7 @@ import numpy as np
 from PIL import Image
 
 from anchorvla_jax.sim import visual
+from anchorvla_jax.arguments import ArgumentParser
 
 
 def _mean_texel(path, opaque_only=False):
@@ -68,6 +69,6 @@ def check(assets: pathlib.Path) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--assets", type=pathlib.Path, required=True, help="SimplerEnv's simplerenv_bridge folder")
     check(parser.parse_args().assets)

@@ -24,6 +24,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from anchorvla_jax.sim import scene, visual  # noqa: E402
+from anchorvla_jax.arguments import ArgumentParser
 
 # wx250s.urdf <visual> of each link, by our body name: (mesh, rpy, xyz); mesh scale 0.001.
 URDF_VISUALS = {
@@ -90,7 +91,7 @@ def set_arm(mj_model, data, q):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--meshes", type=pathlib.Path, required=True, help="folder of WXSA-250-M-*.stl")
     parser.add_argument("--random-poses", type=int, default=7, help="random arm poses per scene")
     parser.add_argument("--seed", type=int, default=0)

@@ -10,7 +10,6 @@ threads in one process; "processes" rows add grain worker processes (mp_prefetch
 
 from __future__ import annotations
 
-import argparse
 import os
 import pathlib
 import platform
@@ -21,6 +20,7 @@ import time
 import numpy as np
 
 from anchorvla_jax.data import convert, pipeline, rlds
+from anchorvla_jax.arguments import ArgumentParser
 
 
 def synthetic_frames(num_frames: int, rng: np.random.Generator, size: int = 256) -> np.ndarray:
@@ -112,7 +112,7 @@ def _cpu_seconds() -> float:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--store", help="frame store to read")
     parser.add_argument("--make_synthetic", metavar="DIR", help="write a synthetic 256x256 store to DIR and exit")
     parser.add_argument("--episodes", type=int, default=64)

@@ -44,6 +44,7 @@ from anchorvla_jax.data import stats as stats_lib
 from anchorvla_jax.data.standardize import StandardizeConfig, standardize_episode
 from anchorvla_jax.data.store import (LOWDIM_ARRAYS, STORE_FORMAT, STORE_FORMAT_VERSION, STORE_MANIFEST,
                                       pack_frame_record)
+from anchorvla_jax.arguments import ArgumentParser
 
 logger = logging.getLogger(__name__)
 STATS_SPLIT = "train"
@@ -566,8 +567,8 @@ def _report(summary: dict[str, Any], bar) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--src", required=True, help="TFDS dataset version dir, e.g. .../bridge_dataset/1.0.0")
     parser.add_argument("--dst", required=True, help="output frame store directory")
     parser.add_argument("--cameras", default="image_0",

@@ -12,12 +12,12 @@ does not.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 
 from anchorvla_jax.data import pipeline
+from anchorvla_jax.arguments import ArgumentParser
 
 
 def _rss_bytes(pid: int) -> int:
@@ -46,7 +46,7 @@ def total_rss_bytes() -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--store", required=True)
     parser.add_argument("--minutes", type=float, default=20.0)
     parser.add_argument("--warmup_minutes", type=float, default=2.0)

@@ -29,6 +29,7 @@ from anchorvla_jax.models.qwen2_5_vl.prompt import ByteTokenizer, HFTokenizer
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.training.checkpoint import fingerprint, param_name
+from anchorvla_jax.arguments import ArgumentParser
 
 FORMAT = "anchorvla_jax.policy"
 FORMAT_VERSION = 1
@@ -146,11 +147,8 @@ def _exported_tokenizer(directory: pathlib.Path, experiment_config, meta: dict):
 
 
 def main(argv=None) -> int:
-    import argparse
-
-
-    parser = argparse.ArgumentParser(description="Export a training checkpoint as a portable policy directory "
-                                                 "(config, statistics, tokenizer, safetensors parameters).")
+    parser = ArgumentParser(description="Export a training checkpoint as a portable policy directory "
+                            "(config, statistics, tokenizer, safetensors parameters).")
     parser.add_argument("--checkpoint", required=True, help="a training workdir, checkpoints/ or checkpoints/<step>/")
     parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     parser.add_argument("--dataset-name", default=None, help="whose normalisation statistics the policy keeps")

@@ -18,6 +18,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks, visual
+from anchorvla_jax.arguments import ArgumentParser
 
 LABEL_HEIGHT = 16
 JPEG_QUALITY = 80
@@ -96,7 +97,7 @@ def write_pictures(out_dir, image_size: int = 224, episode_ids=(0, 7, 14, 21), s
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="docs/images")
     parser.add_argument("--image-size", type=int, default=224)
     args = parser.parse_args(argv)

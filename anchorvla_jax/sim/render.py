@@ -52,6 +52,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
+
 # MuJoCo's geom type codes (mjtGeom), as plain ints so they can live in static metadata.
 GEOM_PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 GEOM_SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -855,9 +857,7 @@ def benchmark_render(batch_sizes: Sequence[int] = (1, 8), height: int = 224, wid
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Time the JAX renderer (frames/s) on a ~30-geom scene.")
+    parser = ArgumentParser(description="Time the JAX renderer (frames/s) on a ~30-geom scene.")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--height", type=int, default=224)
     parser.add_argument("--width", type=int, default=224)

@@ -15,7 +15,6 @@ with their status (143 / 130, train.py's for a clean stop by a signal).
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import socket
@@ -25,6 +24,7 @@ import threading
 import time
 
 from anchorvla_jax.training import distributed
+from anchorvla_jax.arguments import ArgumentParser
 
 
 def free_port() -> int:
@@ -139,9 +139,9 @@ def main(argv: list[str] | None = None) -> int:
         own, command = argv[:split], argv[split + 1:]
     else:
         own, command = argv, []
-    parser = argparse.ArgumentParser(prog="python -m anchorvla_jax.training.launch",
-                                     description=__doc__.split("\n\n")[0],
-                                     epilog="the command follows --, e.g. -- python train.py --config ...")
+    parser = ArgumentParser(prog="python -m anchorvla_jax.training.launch",
+                            description=__doc__.split("\n\n")[0],
+                            epilog="the command follows --, e.g. -- python train.py --config ...")
     parser.add_argument("--processes", type=int, required=True, help="number of JAX processes")
     parser.add_argument("--cpu-devices", type=int, help="CPU devices per process (JAX_PLATFORMS=cpu)")
     parser.add_argument("--port", type=int, help="coordinator port on 127.0.0.1 (default: a free one)")
