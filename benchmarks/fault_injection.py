@@ -70,11 +70,11 @@ def synthetic_dataset(root: pathlib.Path, num_episodes: int = 4, per_shard: int 
     import numpy as np
 
     import data_test_utils as util
-    from anchorvla_jax.data import rlds
+    from anchorvla_jax.data import rlds_writer
 
     rng = np.random.default_rng(seed)
     episodes = [util.synthetic_episode(steps, rng, image_size=image_size) for _ in range(num_episodes)]
-    return rlds.write_rlds_dataset(episodes, root, "synthetic", "train", episodes_per_shard=per_shard)
+    return rlds_writer.write_rlds_dataset(episodes, root, "synthetic", "train", episodes_per_shard=per_shard)
 
 
 def fixture_copy(root: pathlib.Path) -> pathlib.Path:
@@ -221,12 +221,12 @@ def _(tmp):
 @case("convert: finished store, source shrunk 25 -> 10 episodes", "refused, naming 25 -> 10; --overwrite rebuilds")
 def _(tmp):
     import data_test_utils as util
-    from anchorvla_jax.data import convert, rlds
+    from anchorvla_jax.data import convert, rlds_writer
 
     version_dir = synthetic_dataset(tmp / "src", num_episodes=25, per_shard=25)
     convert.convert_dataset(version_dir, tmp / "store", options(), progress=False)
     episodes = [e for e in util.raw_split_episodes(version_dir, "train")][:10]
-    rlds.write_rlds_dataset(({"steps": {"observation": {"image_0": e["image_0"], "state": e["state"]},
+    rlds_writer.write_rlds_dataset(({"steps": {"observation": {"image_0": e["image_0"], "state": e["state"]},
                                         "action": e["action"], "language_instruction": e["instructions"]}}
                              for e in episodes), tmp / "src", "synthetic", "train", episodes_per_shard=25)
     ok, observed = raised(lambda: convert.convert_dataset(version_dir, tmp / "store", options(), progress=False),
@@ -618,7 +618,7 @@ def _(tmp):
 
 CONVERT_PROCESS = """
 import sys
-from anchorvla_jax.data import convert, rlds
+from anchorvla_jax.data import convert, rlds, rlds_writer
 rlds._tfds()  # the slow import, before the clock starts
 print("READY", flush=True)
 sys.exit(convert.main(["--src", sys.argv[1], "--dst", sys.argv[2], "--workers", "1", "--no_progress"]))

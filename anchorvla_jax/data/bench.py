@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from anchorvla_jax.data import convert, pipeline, rlds
+from anchorvla_jax.data import convert, pipeline, rlds_writer
 from anchorvla_jax.arguments import ArgumentParser
 
 
@@ -62,7 +62,7 @@ def make_synthetic_store(store_dir: str | os.PathLike, num_episodes: int = 64, e
                    "episode_metadata": {"file_path": f"synthetic/{episode}", "episode_id": episode}}
 
     with tempfile.TemporaryDirectory(dir=store_dir.parent if store_dir.parent.exists() else None) as tmp:
-        version_dir = rlds.write_rlds_dataset(episodes(), tmp, "synthetic_bridge", "train",
+        version_dir = rlds_writer.write_rlds_dataset(episodes(), tmp, "synthetic_bridge", "train",
                                               camera_names=("image_0",), episodes_per_shard=16)
         convert.convert_dataset(version_dir, store_dir, convert.ConvertOptions(cameras=("image_0",)),
                                 workers=workers, progress=False, overwrite=True)

@@ -7,7 +7,7 @@ writes `OUT/bridge_sim/1.0.0/` (TFDS ArrayRecord, readable with `tfds.builder_fr
 the third-person camera), `observation/state` [x, y, z, roll, pitch, yaw, gripper opening],
 `action` [dx, dy, dz, droll, dpitch, dyaw, gripper 1 open / 0 closed], `language_instruction`.
 
-The dataset is written by `data.rlds.write_rlds_dataset` (TFDS FeaturesDict + array_record, no TensorFlow),
+The dataset is written by `data.rlds_writer.write_rlds_dataset` (TFDS FeaturesDict + array_record, no TensorFlow),
 the writer every RLDS dataset of the project goes through, so the schema is defined once.
 """
 
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anchorvla_jax import sim
-from anchorvla_jax.data import rlds
+from anchorvla_jax.data import rlds_writer
 from anchorvla_jax.sim import controller, expert, tasks
 from anchorvla_jax.sim import env as env_lib
 
@@ -74,7 +74,7 @@ def _record_with_phase(env, state, expert_state):
 
 
 def rlds_episode(episode: dict, episode_id: int) -> dict:
-    """One collected episode in the mapping `data.rlds.write_rlds_dataset` takes: the third-person camera as
+    """One collected episode in the mapping `data.rlds_writer.write_rlds_dataset` takes: the third-person camera as
     `image_0` (the writer fills the absent cameras with zeros and `has_image_k` = False, as BridgeData V2
     does), the reward 1 on the last step of a successful episode only (failures are kept with
     `--keep-failures`)."""
@@ -96,7 +96,7 @@ def write_dataset(episodes: Sequence[dict], out_dir, split: str = "train", episo
     """Writes `episodes` (from `collect_episodes`) as `OUT/bridge_sim/1.0.0/`, a TFDS ArrayRecord dataset in the
     BridgeData V2 schema, through the project's one RLDS writer (`data.rlds`, TensorFlow-free)."""
 
-    return rlds.write_rlds_dataset(  # refuses an empty list itself
+    return rlds_writer.write_rlds_dataset(  # refuses an empty list itself
         (rlds_episode(e, i) for i, e in enumerate(episodes)), out_dir, DATASET_NAME, split,
         episodes_per_shard=episodes_per_shard,
         description="Scripted-expert demonstrations of the SimplerEnv WidowX tasks (anchorvla_jax.sim.collect), "

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import data_test_utils as util
-from anchorvla_jax.data import convert, rlds
+from anchorvla_jax.data import convert, rlds, rlds_writer
 from anchorvla_jax.data.store import FrameStore, FrameStoreError
 
 STRICT = convert.ConvertOptions(cameras=("image_0",))
@@ -22,7 +22,7 @@ SKIP = convert.ConvertOptions(cameras=("image_0",), skip_bad_episodes=True)
 def _three_episode_dataset(root: pathlib.Path) -> pathlib.Path:
     rng = np.random.default_rng(1)
     episodes = [util.synthetic_episode(6, rng, image_size=32) for _ in range(3)]
-    return rlds.write_rlds_dataset(episodes, root, "synthetic", "train")
+    return rlds_writer.write_rlds_dataset(episodes, root, "synthetic", "train")
 
 
 def _corrupt_jpeg(example):
@@ -120,7 +120,7 @@ def test_truncated_shard_is_named_or_its_unreadable_episodes_counted(tmp_path, r
 def test_interrupted_conversion_is_never_a_store_and_resumes(tmp_path, monkeypatch):
     rng = np.random.default_rng(2)
     episodes = [util.synthetic_episode(4, rng, image_size=16) for _ in range(4)]
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path / "src", "synthetic", "train", episodes_per_shard=2)
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path / "src", "synthetic", "train", episodes_per_shard=2)
     dst = tmp_path / "store"
     partial = tmp_path / ".store.partial"
     real_convert_shard = convert._convert_shard
@@ -157,7 +157,7 @@ def test_interrupted_conversion_is_never_a_store_and_resumes(tmp_path, monkeypat
 def test_partial_conversion_with_other_options_starts_clean(tmp_path, monkeypatch):
     rng = np.random.default_rng(3)
     episodes = [util.synthetic_episode(4, rng, image_size=16) for _ in range(4)]
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path / "src", "synthetic", "train", episodes_per_shard=2)
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path / "src", "synthetic", "train", episodes_per_shard=2)
     real_convert_shard = convert._convert_shard
 
     def crash_on_second_shard(task):

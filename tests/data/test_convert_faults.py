@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import data_test_utils as util
-from anchorvla_jax.data import convert, pipeline, rlds
+from anchorvla_jax.data import convert, pipeline, rlds, rlds_writer
 from anchorvla_jax.data.store import FrameStoreError
 
 STRICT = convert.ConvertOptions(cameras=("image_0",))
@@ -25,7 +25,7 @@ SKIP = convert.ConvertOptions(cameras=("image_0",), skip_bad_episodes=True)
 def _dataset(root: pathlib.Path, num_episodes: int = 4, seed: int = 5) -> pathlib.Path:
     rng = np.random.default_rng(seed)
     episodes = [util.synthetic_episode(4, rng, image_size=16) for _ in range(num_episodes)]
-    return rlds.write_rlds_dataset(episodes, root, "synthetic", "train", episodes_per_shard=2)
+    return rlds_writer.write_rlds_dataset(episodes, root, "synthetic", "train", episodes_per_shard=2)
 
 
 def _files(store: pathlib.Path) -> dict[str, bytes]:

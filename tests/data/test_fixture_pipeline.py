@@ -102,12 +102,12 @@ def test_a_dimension_constant_up_to_float32_rounding_normalises_to_zero(tmp_path
     values all over [-1, 1] (and float32 and float64 evaluations of the formula disagree completely: this
     failed on a fresh clone). The statistics must call the dimension constant, the samples hold 0 for it,
     and every other dimension still equals the independent float64 computation."""
-    from anchorvla_jax.data import convert, rlds
+    from anchorvla_jax.data import convert, rlds_writer
 
     rng = np.random.default_rng(0)
     episodes = [util.synthetic_episode(8, rng, image_size=16, instruction=f"task {i % 2}",
                                        yaw_start=np.pi - 0.12 if i % 2 else 0.0, yaw_step=0.05) for i in range(6)]
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path / "rlds", "bridge_dataset", "train")
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path / "rlds", "bridge_dataset", "train")
     store = tmp_path / "store"
     convert.convert_dataset(version_dir, store, convert.ConvertOptions(cameras=("image_0",), splits=("train",)),
                             progress=False)
@@ -176,7 +176,7 @@ def test_xlerobot_layout_three_cameras_one_anchored_non_square_12d_joint_actions
     images, the first camera alone giving the anchor; every image is the stored JPEG decoded and resized
     (training's filter), every chunk the recorded actions of its steps, normalised; the batch has the shapes
     `batch_spec` promises."""
-    from anchorvla_jax.data import convert, rlds, transforms
+    from anchorvla_jax.data import convert, rlds_writer, transforms
     from anchorvla_jax.data import stats as stats_lib
     from anchorvla_jax.data.standardize import StandardizeConfig
 
@@ -188,7 +188,7 @@ def test_xlerobot_layout_three_cameras_one_anchored_non_square_12d_joint_actions
         observation["state"] = rng.uniform(-1, 1, (6, 12)).astype(np.float32)
         episodes.append({"steps": {"observation": observation, "action": rng.uniform(-1, 1, (6, 12)).astype(np.float32),
                                    "language_instruction": f"task {i}"}})
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path / "rlds", "xlerobot", "train", camera_names=cameras,
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path / "rlds", "xlerobot", "train", camera_names=cameras,
                                           state_dim=12, action_dim=12)
     store_dir = tmp_path / "store"
     options = convert.ConvertOptions(cameras=cameras, standardize=StandardizeConfig.joint_space())

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import data_test_utils as util
-from anchorvla_jax.data import convert, pipeline, rlds
+from anchorvla_jax.data import convert, pipeline, rlds, rlds_writer
 from anchorvla_jax.data.standardize import StandardizeConfig
 from anchorvla_jax.data.store import FrameStore
 
@@ -31,8 +31,8 @@ def test_writer_round_trips_through_reader_and_tfds_data_source(tmp_path):
     rng = np.random.default_rng(0)
     episodes = [util.synthetic_episode(n, rng, image_size=24, instruction=f"task {n}") for n in (1, 2, 3, 5)]
     episodes[1]["episode_metadata"] = {"file_path": "sim/ep1", "episode_id": 41}
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path, "sim_demos", "train", episodes_per_shard=3)
-    rlds.write_rlds_dataset(episodes[:1], tmp_path, "sim_demos", "val")
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path, "sim_demos", "train", episodes_per_shard=3)
+    rlds_writer.write_rlds_dataset(episodes[:1], tmp_path, "sim_demos", "val")
     dataset = rlds.RldsDataset(version_dir)
     assert dataset.file_format == "array_record" and sorted(dataset.split_names) == ["train", "val"]
     assert [s.num_episodes for s in dataset.shards("train")] == [3, 1]
@@ -61,11 +61,11 @@ def test_writer_rejects_inconsistent_image_shapes(tmp_path):
     rng = np.random.default_rng(0)
     episodes = [util.synthetic_episode(2, rng, image_size=16), util.synthetic_episode(2, rng, image_size=20)]
     with pytest.raises(ValueError, match="episode 1.*image shape"):
-        rlds.write_rlds_dataset(episodes, tmp_path, "bad", "train")
+        rlds_writer.write_rlds_dataset(episodes, tmp_path, "bad", "train")
 
 
 def _convert(tmp_path, episodes, standardize=StandardizeConfig(), cameras=("image_0",), name="synthetic"):
-    version_dir = rlds.write_rlds_dataset(episodes, tmp_path / "src", name, "train")
+    version_dir = rlds_writer.write_rlds_dataset(episodes, tmp_path / "src", name, "train")
     dst = tmp_path / "store"
     convert.convert_dataset(version_dir, dst, convert.ConvertOptions(cameras=cameras, standardize=standardize),
                             progress=False)

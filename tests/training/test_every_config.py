@@ -33,7 +33,7 @@ COMPILED = ("xlerobot_anchor4d",)
 def robot_store(root: pathlib.Path, cameras: tuple[str, ...], state_dim: int, action_dim: int) -> str:
     """A tiny store of the config's cameras and dimensions (the xLerobot layout: 3 cameras, 12-d joints), as
     tests/data builds one; reused when it exists."""
-    from anchorvla_jax.data import convert, rlds
+    from anchorvla_jax.data import convert, rlds_writer
     from anchorvla_jax.data.standardize import StandardizeConfig
 
     store = root / f"store_{'_'.join(cameras)}_{state_dim}_{action_dim}"
@@ -45,7 +45,7 @@ def robot_store(root: pathlib.Path, cameras: tuple[str, ...], state_dim: int, ac
             observation["state"] = rng.uniform(-1, 1, (6, state_dim)).astype(np.float32)
             episodes.append({"steps": {"observation": observation, "language_instruction": f"task {i}",
                                        "action": rng.uniform(-1, 1, (6, action_dim)).astype(np.float32)}})
-        source = rlds.write_rlds_dataset(episodes, root / f"rlds_{store.name}", "robot", "train", camera_names=cameras,
+        source = rlds_writer.write_rlds_dataset(episodes, root / f"rlds_{store.name}", "robot", "train", camera_names=cameras,
                                          state_dim=state_dim, action_dim=action_dim)
         options = convert.ConvertOptions(cameras=cameras, standardize=StandardizeConfig.joint_space())
         convert.convert_dataset(source, store, options, progress=False)

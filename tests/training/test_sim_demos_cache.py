@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from anchorvla_jax.data import rlds
+from anchorvla_jax.data import rlds_writer
 from anchorvla_jax.data.store import FrameStore, store_identity
 from anchorvla_jax.sim import collect
 from anchorvla_jax.training import config as config_lib
@@ -33,7 +33,7 @@ def _config(workdir):
 def _collected(workdir, num_episodes: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     episodes = [util.synthetic_episode(4, rng, image_size=16) for _ in range(num_episodes)]
-    rlds.write_rlds_dataset(episodes, workdir / "sim_demos" / "rlds", collect.DATASET_NAME, "train")
+    rlds_writer.write_rlds_dataset(episodes, workdir / "sim_demos" / "rlds", collect.DATASET_NAME, "train")
     settings = {"tasks": "all", "episodes_per_task": 1, "image_size": 0, "seed": 42}
     (workdir / "sim_demos" / "collect_settings.json").write_text(json.dumps(settings))
 
