@@ -31,6 +31,7 @@ from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
 from anchorvla_jax.inference.checkpoints import PolicyBundle
 from anchorvla_jax.inference.policy import Policy, PolicyOptions
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.arguments import ArgumentParser
@@ -99,7 +100,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     # The weights as a training checkpoint restores them (scanned stacks, float32), then laid out for --opt; the
     # timing does not depend on their values.
-    params = P.benchmark_params(training_model, seed=0, flax_init=args.flax_init)
+    params = random_params.benchmark_params(training_model, seed=0, flax_init=args.flax_init)
     params = P.inference_params(params, config_lib.policy_config(c.model), options)
     jax.block_until_ready(params)
     init_s = time.perf_counter() - t0

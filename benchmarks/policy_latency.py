@@ -28,6 +28,7 @@ import numpy as np
 
 from anchorvla_jax.models import diffusion
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.training.metrics import xla_cost
@@ -61,7 +62,7 @@ _BASE: dict = {}
 def base_weights(model: P.AnchorVLA4D, key: tuple, flax_init: bool):
     if _BASE.get("key") != key:
         _BASE.clear()
-        _BASE.update(key=key, params=P.benchmark_params(model, seed=0, flax_init=flax_init))
+        _BASE.update(key=key, params=random_params.benchmark_params(model, seed=0, flax_init=flax_init))
         jax.block_until_ready(_BASE["params"])
     return _BASE["params"]
 

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import loop
 from anchorvla_jax.training import setup as setup_lib
@@ -94,7 +95,7 @@ def build_setup(batch_size: int, args, store_dir: str):
     ts, _ = setup_lib.build(c, batches=iter(()), stats={})
     if not args.flax_init:  # the step's time does not depend on the values; its compile-free init saves minutes
         model = P.AnchorVLA4D(config_lib.policy_config(c.model))
-        ts = dataclasses.replace(ts, init_params=lambda rng, model=model: P.timing_params(model, seed=0))
+        ts = dataclasses.replace(ts, init_params=lambda rng, model=model: random_params.timing_params(model, seed=0))
     return c, ts
 
 
@@ -254,7 +255,7 @@ def main(argv=None):
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
     parser.add_argument("--flax-init", action="store_true",
                         help="initialise through the model's own init (compiles the forward pass; slow at full size) "
-                             "instead of policy.timing_params")
+                             "instead of random_params.timing_params")
     parser.add_argument("--compile-only", action="store_true",
                         help="compile against abstract shapes and report the compiled memory (no state is allocated)")
     parser.add_argument("--all-sizes", action="store_true", help="time every size, not only the largest that runs")

@@ -11,6 +11,7 @@ import jax
 import ml_collections
 
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.training import checkpoint as ckpt_lib
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training.prompts import policy_and_prompts, tokenizer_for
@@ -95,7 +96,7 @@ def load_training_checkpoint(path, step: int | None = None, dataset_name: str | 
 
 def random_bundle(experiment_config: ml_collections.ConfigDict, seed: int = 0,
                   source: str = "random weights (timing and tests only)") -> PolicyBundle:
-    """Random weights (`models.policy.timing_params`: no init compile) and made-up statistics in which every
+    """Random weights (`models.random_params.timing_params`: no init compile) and made-up statistics in which every
     dimension spans [-0.5, 0.5]: the shapes and costs of a trained policy for timings and tests, not its actions.
     A derived prompt length (`model.prompt_length = 0`) is resolved as training would without data: from the
     SimplerEnv instructions and the configured tokenizer."""
@@ -103,7 +104,7 @@ def random_bundle(experiment_config: ml_collections.ConfigDict, seed: int = 0,
         experiment_config = copy.deepcopy(experiment_config)
         experiment_config.model.prompt_length = policy_and_prompts(experiment_config)[0].prompt_length
     policy_config = config_lib.policy_config(experiment_config.model)
-    params = P.timing_params(P.AnchorVLA4D(policy_config), seed=seed)
+    params = random_params.timing_params(P.AnchorVLA4D(policy_config), seed=seed)
 
     def spread(n: int) -> dict:
         return {"q01": [-0.5] * n, "q99": [0.5] * n, "mean": [0.0] * n, "std": [0.3] * n}

@@ -12,6 +12,7 @@ import pytest
 
 from anchorvla_jax.models import layers
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.models import qwen2_5_vl as qwen
 from anchorvla_jax.models.action_head import ScaleDPConfig
 from anchorvla_jax.models.fusion import FusionConfig
@@ -218,7 +219,7 @@ def test_long_instructions_are_truncated_and_counted():
 def test_timing_params_have_the_init_layout_without_compiling_the_model():
     config = tiny_config("anchor4d")
     model, real, sample = built(config)
-    fast = P.timing_params(model, seed=1, std=0.05)
+    fast = random_params.timing_params(model, seed=1, std=0.05)
     real_leaves, real_tree = jax.tree_util.tree_flatten_with_path(real)
     fast_leaves, fast_tree = jax.tree_util.tree_flatten_with_path(fast)
     assert real_tree == fast_tree
@@ -235,11 +236,11 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
             kernels.append(values.std())
             assert abs(values.mean()) < 0.005 and np.abs(values).max() <= 0.05 * 3 ** 0.5 * 1.01, jax.tree_util.keystr(path)
     assert kernels and all(0.048 < s < 0.052 for s in kernels), kernels
-    assert not np.array_equal(np.asarray(P.timing_params(model, seed=2, std=0.05)["head"]["pos_embed"]),
+    assert not np.array_equal(np.asarray(random_params.timing_params(model, seed=2, std=0.05)["head"]["pos_embed"]),
                               np.asarray(fast["head"]["pos_embed"])), "the seed should change the values"
     # The same leaves placed by a given sharding tree, and the sampler runs on them.
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    placed = P.timing_params(model, seed=1, std=0.05, shardings=jax.tree_util.tree_map(lambda _: device, real))
+    placed = random_params.timing_params(model, seed=1, std=0.05, shardings=jax.tree_util.tree_map(lambda _: device, real))
     assert all(x.sharding == device for x in jax.tree_util.tree_leaves(placed))
     # Batch 4: the shapes the overfitting test sampled at, so the compiled sampler is shared.
     batch = model_batch(config, data_batch(4), PromptBuilder(config))
@@ -250,8 +251,8 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
         return all(np.allclose(np.asarray(p), np.asarray(q), rtol=1e-5, atol=1e-7)
                    for p, q in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y), strict=True))
 
-    assert trees_equal(P.benchmark_params(model, seed=3), P.timing_params(model, seed=3))
-    assert trees_equal(P.benchmark_params(model, seed=0, flax_init=True),
+    assert trees_equal(random_params.benchmark_params(model, seed=3), random_params.timing_params(model, seed=3))
+    assert trees_equal(random_params.benchmark_params(model, seed=0, flax_init=True),
                       jax.tree_util.tree_map(np.asarray, nn.meta.unbox(P.init_params(model, jax.random.PRNGKey(0)))))
 
 
@@ -313,7 +314,7 @@ def test_inference_layouts_give_the_training_layouts_chunks():
     base, prompts = prompts_lib.policy_and_prompts(c)  # prompt_length derived and written into c
     assert base.vlm.text_stack.scan and base.spatial_encoder.stack.scan
     obs = observation(model_batch(base, data_batch(), prompts))
-    params = P.timing_params(P.AnchorVLA4D(base), seed=1, std=0.2)
+    params = random_params.timing_params(P.AnchorVLA4D(base), seed=1, std=0.2)
     fast = config_lib.policy_config(config_lib.with_inference_layouts(c, ("flash", "unscan")).model)
     assert fast.vlm.attention_impl == fast.spatial_encoder.attention_impl == "flash" and not fast.vlm.text_stack.scan
     assert c.model.attention_impl == "auto" and c.model.vlm.scan  # the training config is left as it was

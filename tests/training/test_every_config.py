@@ -20,6 +20,7 @@ import numpy as np
 from anchorvla_jax.inference.checkpoints import PolicyBundle, pick_statistics
 from anchorvla_jax.inference.policy import Policy, PolicyOptions
 from anchorvla_jax.models import policy as P
+from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import setup
 from anchorvla_jax.training.train_step import init_train_state, make_train_step
@@ -113,7 +114,7 @@ def test_every_config_trains_one_step_and_acts_once(store_dir, tmp_root):
         run = path.stem in COMPILED
         model = P.AnchorVLA4D(policy)
         if run:  # the initial parameters without compiling the model's init (same tree, shapes and dtypes)
-            state = init_train_state(P.timing_params(model, seed=0), train_setup.tx, jax.random.PRNGKey(0))
+            state = init_train_state(random_params.timing_params(model, seed=0), train_setup.tx, jax.random.PRNGKey(0))
         else:  # shapes and dtypes alone (filling the tiny tree's values takes seconds per file)
             state = jax.eval_shape(lambda p: init_train_state(p, train_setup.tx, jax.random.PRNGKey(0)),
                                    P.abstract_params(model, boxed=False))
