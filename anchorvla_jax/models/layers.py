@@ -79,7 +79,10 @@ class Dense(nn.Module):
         y = jnp.dot(x.astype(self.dtype), kernel.astype(self.dtype))
         if self.use_bias:
             bias = self.param(
-                "bias", nn.with_logical_partitioning(self.bias_init, (self.axes[-1],)), (self.features,), self.param_dtype
+                "bias",
+                nn.with_logical_partitioning(self.bias_init, (self.axes[-1],)),
+                (self.features,),
+                self.param_dtype,
             )
             y = y + bias.astype(self.dtype)
         return y
@@ -115,7 +118,10 @@ class RMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         scale = self.param(
-            "scale", nn.with_logical_partitioning(nn.initializers.ones, (self.axis_name,)), (x.shape[-1],), self.param_dtype
+            "scale",
+            nn.with_logical_partitioning(nn.initializers.ones, (self.axis_name,)),
+            (x.shape[-1],),
+            self.param_dtype,
         )
         x32 = x.astype(jnp.float32)
         normed = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
@@ -141,12 +147,18 @@ class LayerNorm(nn.Module):
         features = x.shape[-1]
         if self.use_scale:
             scale = self.param(
-                "scale", nn.with_logical_partitioning(nn.initializers.ones, (self.axis_name,)), (features,), self.param_dtype
+                "scale",
+                nn.with_logical_partitioning(nn.initializers.ones, (self.axis_name,)),
+                (features,),
+                self.param_dtype,
             )
             y = y * scale.astype(jnp.float32)
         if self.use_bias:
             bias = self.param(
-                "bias", nn.with_logical_partitioning(nn.initializers.zeros, (self.axis_name,)), (features,), self.param_dtype
+                "bias",
+                nn.with_logical_partitioning(nn.initializers.zeros, (self.axis_name,)),
+                (features,),
+                self.param_dtype,
             )
             y = y + bias.astype(jnp.float32)
         return y.astype(self.dtype)
@@ -328,7 +340,9 @@ def sown_per_layer(sown: dict, num_layers: int) -> dict[str, jax.Array]:
     return {name: jnp.stack([layer[name][0] for layer in per_layer]) for name in per_layer[0]}
 
 
-def sinusoidal_embedding(positions: jax.Array, dim: int, max_period: float = 10000.0, cos_first: bool = True) -> jax.Array:
+def sinusoidal_embedding(
+    positions: jax.Array, dim: int, max_period: float = 10000.0, cos_first: bool = True
+) -> jax.Array:
     """[cos, sin] (or [sin, cos]) embedding of scalar positions, frequencies max_period^(-k/(dim/2))."""
     half = dim // 2
     freqs = jnp.exp(-np.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)

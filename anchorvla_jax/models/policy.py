@@ -82,22 +82,30 @@ class PolicyConfig:
         if self.fusion.token_dim != width:
             raise ValueError(f"fusion.token_dim ({self.fusion.token_dim}) must equal the VLM width ({width})")
         if self.fusion.head_width != self.head.width:
-            raise ValueError(f"fusion.head_width ({self.fusion.head_width}) must equal the head width ({self.head.width})")
+            raise ValueError(
+                f"fusion.head_width ({self.fusion.head_width}) must equal the head width ({self.head.width})"
+            )
         if self.uses_spatial_encoder:
             # Read by the head's cross-attention alone, the spatial tokens have its context width; otherwise
             # they sit among (or attend from) the VLM's tokens.
             reader, expected = ("the head's context_dim", self.head.context_dim or self.head.width) \
                 if self.injection == "head_cross_attention" else ("the VLM width", width)
             if self.spatial_encoder.out_dim != expected:
-                raise ValueError(f"spatial_encoder.out_dim ({self.spatial_encoder.out_dim}) must equal {reader} ({expected})")
+                raise ValueError(
+                    f"spatial_encoder.out_dim ({self.spatial_encoder.out_dim}) must equal {reader} ({expected})"
+                )
             if self.spatial_encoder.input_dim != self.vlm.vision.patch_dim:
                 raise ValueError(f"spatial_encoder.input_dim must be the patch size {self.vlm.vision.patch_dim}")
         if self.injection != "concat" and not self.uses_spatial_encoder:
             raise ValueError(f"injection {self.injection!r} needs the spatial encoder (variant 'anchor4d')")
         if self.injection == "head_cross_attention" and not self.head.cross_attention_layers:
-            raise ValueError("injection 'head_cross_attention' needs head.cross_attention_layers (the reference uses 7, 15, 23)")
+            raise ValueError(
+                "injection 'head_cross_attention' needs head.cross_attention_layers (the reference uses 7, 15, 23)"
+            )
         if self.action_dim_weights is not None and len(self.action_dim_weights) != self.head.action_dim:
-            raise ValueError(f"action_dim_weights needs {self.head.action_dim} values, got {len(self.action_dim_weights)}")
+            raise ValueError(
+                f"action_dim_weights needs {self.head.action_dim} values, got {len(self.action_dim_weights)}"
+            )
 
     @property
     def uses_spatial_encoder(self) -> bool:
@@ -156,7 +164,9 @@ class DecoderInputCrossAttention(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
         head_dim = self.width // self.num_heads
-        dense = lambda n, name: layers.Dense(n, ("embed", "heads"), dtype=self.dtype, param_dtype=self.param_dtype, name=name)  # noqa: E731
+        dense = lambda n, name: layers.Dense(  # noqa: E731
+            n, ("embed", "heads"), dtype=self.dtype, param_dtype=self.param_dtype, name=name
+        )
         h = layers.RMSNorm(dtype=self.dtype, param_dtype=self.param_dtype, name="norm")(x)
         b, s, _ = x.shape
         q = dense(self.width, "q")(h).reshape(b, s, self.num_heads, head_dim)
@@ -195,7 +205,9 @@ class AnchorVLA4D(nn.Module):
                 f"[{c.num_anchor_images} anchor + {c.num_cameras} current], got {images.shape}"
             )
         vc = c.vlm.vision
-        return pixel_values_from_uint8(images.reshape(b * v, h, w, 3), vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size)
+        return pixel_values_from_uint8(
+            images.reshape(b * v, h, w, 3), vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size
+        )
 
     def encode_images(self, images: jax.Array) -> jax.Array:
         """ViT embeddings of (B, V', H, W, 3) images: (B, V', tokens_per_image, D). Images never attend to
@@ -203,7 +215,9 @@ class AnchorVLA4D(nn.Module):
         c = self.config
         b, v = images.shape[:2]
         vc = c.vlm.vision
-        pix = pixel_values_from_uint8(images.reshape(b * v, *images.shape[2:]), vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size)
+        pix = pixel_values_from_uint8(
+            images.reshape(b * v, *images.shape[2:]), vc.patch_size, vc.spatial_merge_size, vc.temporal_patch_size
+        )
         grid = np.array([[1, *c.patch_grid]] * (b * v))
         return self.vlm.encode_images(pix, grid).reshape(b, v, c.tokens_per_image, -1)
 
@@ -305,7 +319,9 @@ def _with_image_tokens(config: PolicyConfig, batch: dict) -> dict:
     per_image = [t.vision_start] + [t.image_pad] * c.tokens_per_image + [t.vision_end]
     seq = per_image * c.num_views
     if len(seq) > ids.shape[1]:
-        raise ValueError(f"prompt_length {c.prompt_length} is shorter than the {len(seq)} image tokens of {c.num_views} views")
+        raise ValueError(
+            f"prompt_length {c.prompt_length} is shorter than the {len(seq)} image tokens of {c.num_views} views"
+        )
     ids[:, : len(seq)] = seq
     assert (ids == t.image_pad).sum() == n * ids.shape[0]
     return {**batch, "input_ids": ids}
@@ -315,7 +331,13 @@ def init_params(model: AnchorVLA4D, rng: jax.Array, batch_size: int = 1) -> dict
     c = model.config
     b = _with_image_tokens(c, dummy_batch(c, batch_size))
     variables = model.init(
-        rng, b["input_ids"], b["attention_mask"], b["images"], b["state"], b["action_chunk"], np.zeros((batch_size,), np.int32)
+        rng,
+        b["input_ids"],
+        b["attention_mask"],
+        b["images"],
+        b["state"],
+        b["action_chunk"],
+        np.zeros((batch_size,), np.int32),
     )
     return variables["params"]
 
@@ -391,7 +413,9 @@ def loss_fn(model: AnchorVLA4D, params: Any, batch: dict, rng: jax.Array) -> tup
     noisy = diff.add_noise(schedule, actions, noise, timesteps)
 
     def forward(module: AnchorVLA4D):
-        cond, context, context_mask = module.condition(batch["input_ids"], batch["attention_mask"], batch["images"], batch.get("state"))
+        cond, context, context_mask = module.condition(
+            batch["input_ids"], batch["attention_mask"], batch["images"], batch.get("state")
+        )
         return module.predict(noisy, timesteps, cond, context, context_mask)
 
     prediction = nn.apply(forward, model)({"params": params})
@@ -459,13 +483,17 @@ def sample_actions(
     step_noise = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 1), (steps, *shape)))(per_sample_rngs)
     step_noise = jnp.swapaxes(step_noise, 0, 1)
     if c.injection == "head_cross_attention" and context is None:
-        raise ValueError("spatial_encoder_at_inference=False cannot drop the SE when it feeds the head's cross-attention")
+        raise ValueError(
+            "spatial_encoder_at_inference=False cannot drop the SE when it feeds the head's cross-attention"
+        )
 
     def denoise(x, t):
         return model.apply(variables, x, t, cond, context, context_mask, method=AnchorVLA4D.predict)
 
     schedule = diff.make_schedule(c.diffusion)
-    return diff.sample_loop(schedule, denoise, initial, step_noise, num_inference_steps=num_inference_steps, unroll=unroll)
+    return diff.sample_loop(
+        schedule, denoise, initial, step_noise, num_inference_steps=num_inference_steps, unroll=unroll
+    )
 
 
 def frozen_parameter_patterns(config: PolicyConfig) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -493,7 +521,9 @@ def training_flops_per_sample(config: PolicyConfig, params: Any) -> float:
     seq = c.prompt_length
     flops = 6 * vit * patches + 6 * lm * seq
     flops += 3 * 4 * c.vlm.text.num_hidden_layers * seq * seq * c.vlm.text.hidden_size
-    flops += 3 * 4 * c.vlm.vision.depth * c.patches_per_image * c.patches_per_image * c.vlm.vision.hidden_size * c.num_views
+    flops += (
+        3 * 4 * c.vlm.vision.depth * c.patches_per_image * c.patches_per_image * c.vlm.vision.hidden_size * c.num_views
+    )
     if c.uses_spatial_encoder and "spatial_encoder" in params:
         se = count(params["spatial_encoder"])
         tokens = patches + 1

@@ -183,7 +183,11 @@ class Config:
                 "rms_norm_eps": t.rms_norm_eps,
                 "hidden_act": "silu",
                 "max_position_embeddings": t.max_position_embeddings,
-                "rope_parameters": {"rope_type": "default", "rope_theta": t.rope_theta, "mrope_section": list(t.mrope_section)},
+                "rope_parameters": {
+                    "rope_type": "default",
+                    "rope_theta": t.rope_theta,
+                    "mrope_section": list(t.mrope_section),
+                },
                 "use_sliding_window": False,
                 "tie_word_embeddings": self.tie_word_embeddings,
                 "bos_token_id": k.endoftext,

@@ -90,10 +90,14 @@ class Qwen2_5_VLModel(nn.Module):
         image_embeds: jax.Array | None = None,
         position_ids: jax.Array | None = None,
     ) -> jax.Array:
-        return self.decode(*self.prepare_inputs(input_ids, attention_mask, pixel_values, image_grid_thw, image_embeds, position_ids))
+        return self.decode(
+            *self.prepare_inputs(input_ids, attention_mask, pixel_values, image_grid_thw, image_embeds, position_ids)
+        )
 
 
-def scatter_image_embeds(embeds: jax.Array, input_ids: jax.Array, image_embeds: jax.Array, image_token_id: int) -> jax.Array:
+def scatter_image_embeds(
+    embeds: jax.Array, input_ids: jax.Array, image_embeds: jax.Array, image_token_id: int
+) -> jax.Array:
     """Puts the i-th image embedding at the i-th image-pad token (row-major over the batch), as
     transformers' `masked_scatter` does."""
     is_image = input_ids == image_token_id

@@ -14,10 +14,14 @@ CLIP_MEAN = np.array([0.48145466, 0.4578275, 0.40821073], np.float32)
 CLIP_STD = np.array([0.26862954, 0.26130258, 0.27577711], np.float32)
 
 
-def smart_resize(height: int, width: int, factor: int = 28, min_pixels: int = 56 * 56, max_pixels: int = 14 * 14 * 4 * 1280) -> tuple[int, int]:
+def smart_resize(
+    height: int, width: int, factor: int = 28, min_pixels: int = 56 * 56, max_pixels: int = 14 * 14 * 4 * 1280
+) -> tuple[int, int]:
     """Height and width rounded to multiples of `factor` with the area clamped to [min_pixels, max_pixels]."""
     if max(height, width) / min(height, width) > 200:
-        raise ValueError(f"aspect ratio must be below 200, got {max(height, width) / min(height, width):.1f} for {height}x{width}")
+        raise ValueError(
+            f"aspect ratio must be below 200, got {max(height, width) / min(height, width):.1f} for {height}x{width}"
+        )
     h_bar = round(height / factor) * factor
     w_bar = round(width / factor) * factor
     if h_bar * w_bar > max_pixels:
@@ -31,7 +35,9 @@ def smart_resize(height: int, width: int, factor: int = 28, min_pixels: int = 56
     return h_bar, w_bar
 
 
-def patchify(image_chw: np.ndarray, patch_size: int = 14, merge_size: int = 2, temporal_patch_size: int = 2) -> tuple[np.ndarray, tuple[int, int, int]]:
+def patchify(
+    image_chw: np.ndarray, patch_size: int = 14, merge_size: int = 2, temporal_patch_size: int = 2
+) -> tuple[np.ndarray, tuple[int, int, int]]:
     """(C, H, W) float -> (grid_h * grid_w, C * T * p * p) in merge-block order, and the grid (1, gh, gw).
 
     A still image is repeated `temporal_patch_size` times along time.
@@ -39,10 +45,17 @@ def patchify(image_chw: np.ndarray, patch_size: int = 14, merge_size: int = 2, t
     channels, height, width = image_chw.shape
     gh, gw = height // patch_size, width // patch_size
     if gh % merge_size or gw % merge_size:
-        raise ValueError(f"image of {height}x{width} does not tile into {merge_size}x{merge_size} blocks of {patch_size}-pixel patches")
-    patches = image_chw.reshape(channels, gh // merge_size, merge_size, patch_size, gw // merge_size, merge_size, patch_size)
+        raise ValueError(
+            f"image of {height}x{width} does not tile into {merge_size}x{merge_size} blocks of "
+            f"{patch_size}-pixel patches"
+        )
+    patches = image_chw.reshape(
+        channels, gh // merge_size, merge_size, patch_size, gw // merge_size, merge_size, patch_size
+    )
     patches = patches.transpose(1, 4, 2, 5, 0, 3, 6)  # (bh, bw, mh, mw, C, ph, pw)
-    patches = np.broadcast_to(patches[:, :, :, :, :, None], (*patches.shape[:5], temporal_patch_size, patch_size, patch_size))
+    patches = np.broadcast_to(
+        patches[:, :, :, :, :, None], (*patches.shape[:5], temporal_patch_size, patch_size, patch_size)
+    )
     flat = patches.reshape(gh * gw, channels * temporal_patch_size * patch_size * patch_size)
     return np.ascontiguousarray(flat, dtype=np.float32), (1, gh, gw)
 
@@ -54,7 +67,14 @@ class ImageProcessor:
     min_pixels 0 (`AnchorVLA4D` data configs), which leaves 224x224 inputs unchanged.
     """
 
-    def __init__(self, min_pixels: int = 3136, max_pixels: int = 12845056, patch_size: int = 14, merge_size: int = 2, temporal_patch_size: int = 2):
+    def __init__(
+        self,
+        min_pixels: int = 3136,
+        max_pixels: int = 12845056,
+        patch_size: int = 14,
+        merge_size: int = 2,
+        temporal_patch_size: int = 2,
+    ):
         self.min_pixels = min_pixels
         self.max_pixels = max_pixels
         self.patch_size = patch_size
@@ -109,7 +129,9 @@ def pixel_values_from_uint8(images, patch_size: int = 14, merge_size: int = 2, t
 
     n, height, width, channels = images.shape
     if height % (patch_size * merge_size) or width % (patch_size * merge_size):
-        raise ValueError(f"images of {height}x{width} must be multiples of {patch_size * merge_size}; resize them first")
+        raise ValueError(
+            f"images of {height}x{width} must be multiples of {patch_size * merge_size}; resize them first"
+        )
     x = images.astype(jnp.float32) * (1.0 / 255.0)
     x = (x - jnp.asarray(CLIP_MEAN)) / jnp.asarray(CLIP_STD)
     gh, gw = height // patch_size, width // patch_size

@@ -151,14 +151,18 @@ def expand_images(text: str, tokens_per_image: Sequence[int]) -> str:
     """Replaces the i-th `<image>` with vision-start, tokens_per_image[i] image pads, vision-end."""
     parts = text.split(IMAGE_PLACEHOLDER)
     if len(parts) - 1 != len(tokens_per_image):
-        raise ValueError(f"the prompt has {len(parts) - 1} <image> placeholders but {len(tokens_per_image)} images were given")
+        raise ValueError(
+            f"the prompt has {len(parts) - 1} <image> placeholders but {len(tokens_per_image)} images were given"
+        )
     out = parts[0]
     for n, rest in zip(tokens_per_image, parts[1:]):
         out += "<|vision_start|>" + "<|image_pad|>" * n + "<|vision_end|>" + rest
     return out
 
 
-def chat_prompt_ids(tokenizer: Tokenizer, user_text: str, tokens_per_image: Sequence[int], system_prompt: str = SYSTEM_PROMPT) -> list[int]:
+def chat_prompt_ids(
+    tokenizer: Tokenizer, user_text: str, tokens_per_image: Sequence[int], system_prompt: str = SYSTEM_PROMPT
+) -> list[int]:
     """Token ids of the reference's chat template around `user_text`, with the action tail."""
     text = (
         f"<|im_start|>system\n{system_prompt}<|im_end|>\n<|im_start|>user\n"
@@ -177,7 +181,9 @@ def vanilla_prompt_ids(tokenizer: Tokenizer, instruction: str, tokens_per_image:
     return chat_prompt_ids(tokenizer, VANILLA_USER_TEMPLATE.format(instruction=instruction), [tokens_per_image])
 
 
-def pad_batch(sequences: Sequence[Sequence[int]], pad_id: int, length: int | None = None, multiple_of: int = 8) -> dict[str, np.ndarray]:
+def pad_batch(
+    sequences: Sequence[Sequence[int]], pad_id: int, length: int | None = None, multiple_of: int = 8
+) -> dict[str, np.ndarray]:
     """Right-pads to `length` (or the longest rounded up to `multiple_of`); returns input_ids and attention_mask."""
     longest = max(len(s) for s in sequences)
     if length is None:

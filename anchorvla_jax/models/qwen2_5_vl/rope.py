@@ -92,7 +92,9 @@ def text_inv_freq(head_dim: int, theta: float) -> np.ndarray:
     return 1.0 / (theta ** (np.arange(0, head_dim, 2, dtype=np.float64) / head_dim))
 
 
-def mrope_cos_sin(position_ids: jax.Array, head_dim: int, theta: float, sections: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+def mrope_cos_sin(
+    position_ids: jax.Array, head_dim: int, theta: float, sections: tuple[int, ...]
+) -> tuple[jax.Array, jax.Array]:
     """cos/sin of shape (batch, length, head_dim) in float32 for M-RoPE.
 
     The head_dim/2 frequency slots are split by `sections` into the temporal, height and width axes

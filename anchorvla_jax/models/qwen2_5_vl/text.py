@@ -76,7 +76,9 @@ class DecoderLayer(nn.Module):
         if impl == "cudnn":
             # Causal plus key lengths is exact for right padding (the padded keys come after every
             # valid query); cuDNN's fused kernel takes it without a dense mask.
-            out = jax.nn.dot_product_attention(q, k, v, is_causal=True, key_value_seq_lengths=kv_lengths, implementation="cudnn")
+            out = jax.nn.dot_product_attention(
+                q, k, v, is_causal=True, key_value_seq_lengths=kv_lengths, implementation="cudnn"
+            )
         elif impl == "flash":
             if past:
                 # The causal flag aligns query 0 with key 0, but these queries sit at positions past..past+L-1:
@@ -90,7 +92,14 @@ class DecoderLayer(nn.Module):
         out = layers.checkpoint_name(out.reshape(batch, length, c.num_attention_heads * c.head_dim), layers.ATTN_OUT)
         out = dense(c.hidden_size, ("heads", "embed"), use_bias=False, name="o_proj")(out)
         x = x + layers.checkpoint_name(out, layers.OUT_PROJ)
-        mlp = layers.GatedMLP(c.hidden_size, c.intermediate_size, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp")
+        mlp = layers.GatedMLP(
+            c.hidden_size,
+            c.intermediate_size,
+            use_bias=False,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="mlp",
+        )
         x = x + mlp(norm(name="post_attention_layernorm")(x))
         return x
 

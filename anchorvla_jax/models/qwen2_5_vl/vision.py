@@ -47,7 +47,9 @@ class VisionLayout:
 
 
 @functools.lru_cache(maxsize=64)
-def vision_layout(grids: tuple[tuple[int, int, int], ...], spatial_merge_size: int, window_size: int, patch_size: int) -> VisionLayout:
+def vision_layout(
+    grids: tuple[tuple[int, int, int], ...], spatial_merge_size: int, window_size: int, patch_size: int
+) -> VisionLayout:
     """Window permutation, rotary positions and frame/window segments for `grids` ((t, h, w) per image).
 
     Mirrors transformers' `get_window_index`: the merged grid is padded up to whole windows (by a whole
@@ -184,7 +186,9 @@ class VisionBlock(nn.Module):
         frames, length, _ = x.shape
         norm = functools.partial(layers.RMSNorm, eps=c.rms_norm_eps, dtype=self.dtype, param_dtype=self.param_dtype)
         h = norm(name="norm1")(x)
-        qkv = layers.Dense(3 * c.hidden_size, ("embed", "heads"), dtype=self.dtype, param_dtype=self.param_dtype, name="qkv")(h)
+        qkv = layers.Dense(
+            3 * c.hidden_size, ("embed", "heads"), dtype=self.dtype, param_dtype=self.param_dtype, name="qkv"
+        )(h)
         qkv = layers.checkpoint_name(qkv, layers.QKV_PROJ).reshape(frames, length, 3, c.num_heads, c.head_dim)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         q = apply_rotary(q, cos, sin)
@@ -199,7 +203,14 @@ class VisionBlock(nn.Module):
         out = layers.Dense(c.hidden_size, ("heads", "embed"), dtype=self.dtype, param_dtype=self.param_dtype,
                            name="proj")(out)
         x = x + layers.checkpoint_name(out, layers.OUT_PROJ)
-        mlp = layers.GatedMLP(c.hidden_size, c.intermediate_size, use_bias=True, dtype=self.dtype, param_dtype=self.param_dtype, name="mlp")
+        mlp = layers.GatedMLP(
+            c.hidden_size,
+            c.intermediate_size,
+            use_bias=True,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="mlp",
+        )
         x = x + mlp(norm(name="norm2")(x))
         return x
 
@@ -232,7 +243,9 @@ class PatchMerger(nn.Module):
         x = x.reshape(-1, width)
         x = layers.Dense(width, ("embed", "mlp"), dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_0")(x)
         x = nn.gelu(x, approximate=False)
-        return layers.Dense(c.out_hidden_size, ("mlp", "embed"), dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_2")(x)
+        return layers.Dense(
+            c.out_hidden_size, ("mlp", "embed"), dtype=self.dtype, param_dtype=self.param_dtype, name="mlp_2"
+        )(x)
 
 
 class VisionTower(nn.Module):
@@ -255,7 +268,12 @@ class VisionTower(nn.Module):
                 f"({layout.num_patches}, {c.patch_dim})"
             )
         x = layers.Dense(
-            c.hidden_size, ("patch", "embed"), use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name="patch_embed"
+            c.hidden_size,
+            ("patch", "embed"),
+            use_bias=False,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="patch_embed",
         )(pixel_values).astype(jnp.float32)  # float32 residual stream, as in the decoder
         mu = c.merge_unit
         x = x.reshape(-1, mu, c.hidden_size)[layout.window_index].reshape(-1, c.hidden_size)
