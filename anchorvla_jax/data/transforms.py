@@ -134,7 +134,7 @@ def color_jitter_matrix(mean_rgb: np.ndarray, config: ImageAugmentConfig, rng: n
             offset = [brightness * v for v in offset]
         elif op == 1:  # contrast: blend with the mean grey of the image as it is now
             current_mean = [m + o for m, o in zip(_matvec3(matrix, mean), offset)]
-            grey_mean = sum(l * m for l, m in zip(luma, current_mean))
+            grey_mean = sum(weight * m for weight, m in zip(luma, current_mean))
             matrix = [[contrast * v for v in row] for row in matrix]
             offset = [contrast * v + (1 - contrast) * grey_mean for v in offset]
         elif op == 2:  # saturation: blend with the per-pixel grey

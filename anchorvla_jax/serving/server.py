@@ -5,8 +5,9 @@ requests that arrive together (within `batch_window_s` of the first, up to `max_
 other robots in an episode have not sent theirs, so a lone robot never waits) are checked and resized one by
 one (on a pool of host threads, as they arrive), then stacked, padded to a bucket size (1, 2, 4, ... max_batch:
 one compile per bucket) and run as one `Policy.act_prepared` call; every robot gets back its own row. A request
-that fails its checks is answered with an error and leaves the others, its own episode and the server untouched. All policy calls run on one worker
-thread, so the event loop keeps accepting connections and messages meanwhile. The protocol is in `client.py`.
+that fails its checks is answered with an error and leaves the others, its own episode and the server untouched.
+All policy calls run on one worker thread, so the event loop keeps accepting connections and messages meanwhile.
+The protocol is in `client.py`.
 """
 
 from __future__ import annotations

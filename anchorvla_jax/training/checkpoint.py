@@ -148,7 +148,9 @@ class Checkpointer:
         self.async_save = async_save
         self.manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=async_save, create=True),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, enable_async_checkpointing=async_save, create=True
+            ),
             item_names=("state", "data", "meta"),
         )
         self._unsealed: list[int] = []  # saved steps not yet sealed (their asynchronous save may still run)
@@ -297,7 +299,9 @@ class Checkpointer:
                             "moved_to": str(target)})
         self.manager.reload()
 
-    def restore(self, abstract_state: Any, step: int | None = None, expect_fingerprint: str | None = None) -> tuple[Any, dict, dict]:
+    def restore(
+        self, abstract_state: Any, step: int | None = None, expect_fingerprint: str | None = None
+    ) -> tuple[Any, dict, dict]:
         """(state, data_state, meta) of `step` (latest by default), placed as `abstract_state`'s shardings."""
         step = self.latest_step() if step is None else step
         if step is None:
@@ -414,7 +418,9 @@ def restore_params(path: str | pathlib.Path, params: Any, fresh: tuple[str, ...]
     kept = {n for n in names if not any(p.search(n) for p in patterns)}
     target = {"params": _select(params, kept)}
     target = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), target)
-    restore_args = jax.tree_util.tree_map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding, global_shape=x.shape, dtype=x.dtype), target)
+    restore_args = jax.tree_util.tree_map(
+        lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding, global_shape=x.shape, dtype=x.dtype), target
+    )
     with ocp.PyTreeCheckpointer() as checkpointer:
         saved = checkpointer.metadata(step_dir / "state")
         saved_tree = getattr(saved, "item_metadata", saved)

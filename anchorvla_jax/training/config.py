@@ -274,7 +274,8 @@ def policy_config(m: ml_collections.ConfigDict) -> PolicyConfig:
     spatial = SpatialEncoderConfig(
         input_dim=vlm.vision.patch_dim, dim=se.dim, depth=se.depth, num_heads=se.num_heads, out_dim=spatial_width,
         intermediate_layers=tuple(se.intermediate_layers), trainable=se.trainable, stack=_stack(se),
-        attention_impl="xla" if m.attention_impl == "auto" else m.attention_impl, dtype=m.dtype, param_dtype=m.param_dtype,
+        attention_impl="xla" if m.attention_impl == "auto" else m.attention_impl, dtype=m.dtype,
+        param_dtype=m.param_dtype,
     )
     head = ScaleDPConfig(
         action_dim=m.action_dim, horizon=m.action_horizon, depth=h.depth or depth, width=head_width,
@@ -332,8 +333,8 @@ def optimizer_config(c: ml_collections.ConfigDict) -> OptimizerConfig:
     return OptimizerConfig(
         learning_rate=o.learning_rate, schedule=o.schedule, warmup_fraction=o.warmup_fraction,
         total_steps=c.train.total_steps, final_lr_fraction=o.final_lr_fraction, b1=o.b1, b2=o.b2, eps=o.eps,
-        weight_decay=o.weight_decay, grad_clip_norm=o.grad_clip_norm, frozen=tuple(o.frozen), unfrozen=tuple(o.unfrozen),
-        mu_dtype=o.mu_dtype,
+        weight_decay=o.weight_decay, grad_clip_norm=o.grad_clip_norm, frozen=tuple(o.frozen),
+        unfrozen=tuple(o.unfrozen), mu_dtype=o.mu_dtype,
     )
 
 
@@ -350,7 +351,8 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
     if t.global_batch_size < 1 or t.total_steps < 1:
         raise ValueError("train.global_batch_size and train.total_steps must be positive")
     if t.global_batch_size % t.grad_accum_steps:
-        raise ValueError(f"train.global_batch_size {t.global_batch_size} is not divisible by train.grad_accum_steps {t.grad_accum_steps}")
+        raise ValueError(f"train.global_batch_size {t.global_batch_size} is not divisible by "
+                         f"train.grad_accum_steps {t.grad_accum_steps}")
     if not 0.0 <= t.max_truncated_fraction <= 1.0:
         raise ValueError(f"train.max_truncated_fraction must be in [0, 1], got {t.max_truncated_fraction}")
     if c.data.hflip not in HFLIP_MODES:
@@ -363,7 +365,8 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
     if c.model.anchor_format != "first_frame" and c.model.variant == "vanilla":
         raise ValueError("model.anchor_format is meaningless for the vanilla variant (it sees no anchor)")
     if not c.data.sim_demos.enabled and not any(ds["store_dir"] for ds in c.data.datasets):
-        raise ValueError("data.datasets names no frame store (store_dir) and data.sim_demos is off: nothing to train on")
+        raise ValueError("data.datasets names no frame store (store_dir) and data.sim_demos is off: "
+                         "nothing to train on")
     if c.data.sim_demos.backend not in ("auto",) + sim.BACKENDS:
         raise ValueError(f"data.sim_demos.backend must be one of {('auto',) + sim.BACKENDS}, "
                          f"got {c.data.sim_demos.backend!r}")

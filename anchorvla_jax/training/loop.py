@@ -130,7 +130,9 @@ def abstract_train_state(setup: TrainSetup, state_shardings: TrainState, seed: i
     """Shapes, dtypes and shardings of the train state, nothing allocated: the target of a checkpoint
     restore and of ahead-of-time compilation."""
     shapes = jax.eval_shape(fresh_state_fn(setup), jax.random.PRNGKey(seed))
-    return jax.tree_util.tree_map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, state_shardings)
+    return jax.tree_util.tree_map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, state_shardings
+    )
 
 
 def jit_train_step(setup: TrainSetup, grad_accum_steps: int, state_shardings: TrainState) -> Callable:
@@ -155,7 +157,9 @@ def run(setup: TrainSetup, cfg: LoopConfig, return_state: bool = False) -> dict 
     state_shardings = train_state_shardings(setup)
     param_shardings, opt_shardings = state_shardings.params, state_shardings.opt_state
     fresh_state = fresh_state_fn(setup)
-    checkpointer = ckpt_lib.Checkpointer(os.path.join(cfg.workdir, "checkpoints"), cfg.keep_checkpoints, cfg.async_checkpoints)
+    checkpointer = ckpt_lib.Checkpointer(
+        os.path.join(cfg.workdir, "checkpoints"), cfg.keep_checkpoints, cfg.async_checkpoints
+    )
     abstract_state = abstract_train_state(setup, state_shardings, cfg.seed)
     fingerprint = setup.meta.get("model_fingerprint")
     # The newest checkpoint whose checksums hold; damaged newer ones are moved aside and named.

@@ -72,7 +72,8 @@ def learning_rate_schedule(cfg: OptimizerConfig) -> optax.Schedule:
         if warmup == 0:
             return optax.constant_schedule(cfg.learning_rate)
         return optax.join_schedules(
-            [optax.linear_schedule(0.0, cfg.learning_rate, warmup), optax.constant_schedule(cfg.learning_rate)], [warmup]
+            [optax.linear_schedule(0.0, cfg.learning_rate, warmup), optax.constant_schedule(cfg.learning_rate)],
+            [warmup],
         )
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
@@ -131,7 +132,8 @@ def make_optimizer(cfg: OptimizerConfig, labels: Any, decay: Any = None) -> opta
         parts.append(optax.clip_by_global_norm(cfg.grad_clip_norm))
     parts.append(
         optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay,
-                    mask=decay_mask if decay is None else decay, mu_dtype=None if cfg.mu_dtype == "float32" else jnp.dtype(cfg.mu_dtype))
+                    mask=decay_mask if decay is None else decay,
+                    mu_dtype=None if cfg.mu_dtype == "float32" else jnp.dtype(cfg.mu_dtype))
     )
     train = optax.chain(*parts)
     # Frozen parameters get neither moments (set_to_zero keeps no state) nor updates.

@@ -41,7 +41,9 @@ def _subtree(tree: Any, path: tuple[str, ...]) -> Any:
     return tree
 
 
-def summarize(policy: P.PolicyConfig, frozen: tuple[str, ...] = (), unfrozen: tuple[str, ...] = ()) -> dict[str, dict[str, int]]:
+def summarize(
+    policy: P.PolicyConfig, frozen: tuple[str, ...] = (), unfrozen: tuple[str, ...] = ()
+) -> dict[str, dict[str, int]]:
     """{component: {"total": n, "trainable": n}} plus "vlm", "head_with_adapter", "other" and "total" rows."""
     params = P.abstract_params(P.AnchorVLA4D(policy), boxed=False)
     base_frozen, base_unfrozen = P.frozen_parameter_patterns(policy)

@@ -70,7 +70,9 @@ def guarded_update(tx: optax.GradientTransformation, labels: Any, params: Any, o
     return new_params, new_opt_state, grad_norm, finite
 
 
-def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: Any, grad_accum_steps: int = 1) -> Callable:
+def make_train_step(
+    loss_fn: LossFn, tx: optax.GradientTransformation, labels: Any, grad_accum_steps: int = 1
+) -> Callable:
     """Returns `step(state, batch) -> (state, metrics)`, pure, to be jitted with the state donated.
 
     With `grad_accum_steps` = k the batch's leading axis is split into k micro-batches whose gradients
@@ -96,7 +98,8 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: A
             # Micro-batch i takes rows i, i+k, i+2k, ...: splitting the batch axis this way keeps every
             # micro-batch spread over the batch-sharded devices (the scanned axis stays unsharded).
             micro = jax.tree_util.tree_map(
-                lambda x: x.reshape(x.shape[0] // grad_accum_steps, grad_accum_steps, *x.shape[1:]).swapaxes(0, 1), batch
+                lambda x: x.reshape(x.shape[0] // grad_accum_steps, grad_accum_steps, *x.shape[1:]).swapaxes(0, 1),
+                batch,
             )
             zeros = jax.tree_util.tree_map(jnp.zeros_like, state.params)
 
@@ -108,15 +111,21 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, labels: A
                 aux_sum = jax.tree_util.tree_map(jnp.add, aux_sum, aux)
                 return (grad_sum, loss_sum + loss, aux_sum), None
 
-            aux_shape = jax.eval_shape(lambda: grads_of(state.params, jax.tree_util.tree_map(lambda x: x[0], micro), step_rng)[1])
+            aux_shape = jax.eval_shape(
+                lambda: grads_of(state.params, jax.tree_util.tree_map(lambda x: x[0], micro), step_rng)[1]
+            )
             aux0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_shape)
-            (grads, loss, aux), _ = jax.lax.scan(body, (zeros, jnp.zeros(()), aux0), (micro, jnp.arange(grad_accum_steps)))
+            (grads, loss, aux), _ = jax.lax.scan(
+                body, (zeros, jnp.zeros(()), aux0), (micro, jnp.arange(grad_accum_steps))
+            )
             scale = 1.0 / grad_accum_steps
             grads = jax.tree_util.tree_map(lambda g: g * scale, grads)
             loss = loss * scale
             aux = jax.tree_util.tree_map(lambda a: a * scale, aux)
 
-        new_params, new_opt_state, grad_norm, finite = guarded_update(tx, labels, state.params, state.opt_state, grads, loss)
+        new_params, new_opt_state, grad_norm, finite = guarded_update(
+            tx, labels, state.params, state.opt_state, grads, loss
+        )
 
         new_state = TrainState(
             step=state.step + jnp.where(finite, 1, 0).astype(state.step.dtype),

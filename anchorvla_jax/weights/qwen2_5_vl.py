@@ -94,7 +94,9 @@ def conversion_rules(config: Config) -> list[_Rule]:
         for p in ("gate_proj", "up_proj", "down_proj"):
             rules += _linear(f"{f}/mlp/{p}", f"{h}.mlp.{p}")
     rules += _norm("visual/merger/ln_q", "visual.merger.ln_q")
-    rules += _linear("visual/merger/mlp_0", "visual.merger.mlp.0") + _linear("visual/merger/mlp_2", "visual.merger.mlp.2")
+    rules += (
+        _linear("visual/merger/mlp_0", "visual.merger.mlp.0") + _linear("visual/merger/mlp_2", "visual.merger.mlp.2")
+    )
     rules.append(_Rule("language_model/embed_tokens/embedding", "model.embed_tokens.weight", lambda w: w, lambda w: w))
     for i in range(t.num_hidden_layers):
         f, h = f"language_model/layers/layers_{i}", f"model.layers.{i}"
@@ -246,7 +248,9 @@ def unstack_for_config(flat: dict, config: Config) -> dict:
     return flat
 
 
-def load_pretrained(path: str | os.PathLike, dtype: str = "float32", param_dtype: str | None = None, **config_overrides) -> tuple[Qwen2_5_VLModel, dict]:
+def load_pretrained(
+    path: str | os.PathLike, dtype: str = "float32", param_dtype: str | None = None, **config_overrides
+) -> tuple[Qwen2_5_VLModel, dict]:
     """(model, params) from a local Hugging Face directory.
 
     `dtype` is the compute dtype; `param_dtype` defaults to `dtype`. `config_overrides` are Config
@@ -289,7 +293,11 @@ def save_pretrained(params: dict, config: Config, path: str | os.PathLike, max_s
         size += value.nbytes
     shards.append(current)
     if len(shards) == 1:
-        save_file({k: jnp.asarray(v) for k, v in shards[0].items()}, str(path / "model.safetensors"), metadata={"format": "pt"})
+        save_file(
+            {k: jnp.asarray(v) for k, v in shards[0].items()},
+            str(path / "model.safetensors"),
+            metadata={"format": "pt"},
+        )
         return
     weight_map = {}
     for i, shard in enumerate(shards):
