@@ -3,7 +3,8 @@ episodes, 120 steps, one policy call per step (the paper's protocol), 224x224 ca
 one batch on one accelerator.
 
     PYTHONPATH=. python benchmarks/eval_full_gpu.py [--out f.json] [--repeat]
-    PYTHONPATH=. python benchmarks/eval_full_gpu.py --opt flash,precast,unscan   # the inference layouts (docs/benchmarks.md)
+    PYTHONPATH=. python benchmarks/eval_full_gpu.py --opt flash,precast,unscan   # the inference layouts
+                                                                                 # (docs/benchmarks.md)
     PYTHONPATH=. python benchmarks/eval_full_gpu.py --tiny --episodes 1 --max-steps 4 --image-size 56   # CPU smoke test
 
 It goes through `eval.py`'s own `run_evaluation` (same env, rollout loop, metrics, table and JSON) with a
@@ -72,10 +73,11 @@ def main(argv=None):
                         help="initialise through the model's own init (compiles the forward pass; slow at full size)")
     parser.add_argument("--tiny", action="store_true", help="tiny model sizes, to smoke-test on a CPU")
     parser.add_argument("--tokenizer", default="",
-                        help="'byte' or a tokenizer directory (python -m anchorvla_jax.weights.qwen_tokenizer --out DIR); "
-                             "the prompt length is derived from it (default: the byte tokenizer)")
+                        help="'byte' or a tokenizer directory (python -m anchorvla_jax.weights.qwen_tokenizer "
+                             "--out DIR); the prompt length is derived from it (default: the byte tokenizer)")
     parser.add_argument("--no-anchor-cache", action="store_true",
-                        help="recompute the anchor's ViT embeddings and decoder prefix every step (eval.py --no_anchor_cache)")
+                        help="recompute the anchor's ViT embeddings and decoder prefix every step "
+                             "(eval.py --no_anchor_cache)")
     parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
     parser.add_argument("--opt", default="", help="comma-separated inference options applied to the training-layout "
                         f"weights before the runtime is built: {', '.join(config_lib.INFERENCE_LAYOUTS)} "
@@ -142,14 +144,16 @@ def main(argv=None):
         results = cli.run_evaluation(eval_args, out=text, env=env, policy=runtime)
         wall = time.perf_counter() - t0
         lat = results["summary"]["latency"]
-        run = {"compiled_before": attempt > 0 or not args.no_warmup, "wall_s": wall, "rollout_wall_s": results["summary"]["wall_s"],
+        run = {"compiled_before": attempt > 0 or not args.no_warmup, "wall_s": wall,
+               "rollout_wall_s": results["summary"]["wall_s"],
                "policy_calls": lat["calls"], "policy_first_call_s": lat["first_call_s"],
                "policy_median_s": lat["median_s"], "policy_total_s": float(np.sum(runtime.latencies)),
                "episodes": len(results["episodes"])}
         summary["runs"].append(run)
         print(text.getvalue(), flush=True)
-        print(f"run {attempt + 1} ({'compiled' if run['compiled_before'] else 'cold'}): {run['episodes']} episodes x {args.max_steps} "
-              f"steps in {wall:.1f} s (rollout {run['rollout_wall_s']:.1f} s; policy {run['policy_total_s']:.1f} s over "
+        print(f"run {attempt + 1} ({'compiled' if run['compiled_before'] else 'cold'}): {run['episodes']} episodes x "
+              f"{args.max_steps} steps in {wall:.1f} s (rollout {run['rollout_wall_s']:.1f} s; policy "
+              f"{run['policy_total_s']:.1f} s over "
               f"{run['policy_calls']} calls, median {run['policy_median_s'] * 1e3:.0f} ms, first "
               f"{run['policy_first_call_s']:.1f} s)", flush=True)
         with open(out_json, "w") as f:

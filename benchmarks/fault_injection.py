@@ -717,7 +717,7 @@ def run_table(root: pathlib.Path) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    print(f"| # | case | expected | observed | pass |\n|---|---|---|---|---|")
+    print("| # | case | expected | observed | pass |\n|---|---|---|---|---|")
     for i, row in enumerate(rows, 1):
         observed = row["observed"].replace("|", "/")
         print(f"| {i} | {row['case']} | {row['expected']} | {observed} | {'yes' if row['pass'] else 'NO'} |")

@@ -107,7 +107,8 @@ def time_variant(spec: str, args, references: dict, result: dict, save=lambda: N
         return P.sample_actions(model, p, o, r, num_inference_steps=1, unroll=unroll)
 
     def anchor_cache(p, o):
-        """What an episode's first step leaves in the runtime's memory: the anchor's ViT embeddings, the decoder prefix."""
+        """What an episode's first step leaves in the runtime's memory: the anchor's ViT embeddings, the decoder
+        prefix."""
         embeds = model.apply({"params": p}, o["images"][:, :anchors], method=P.AnchorVLA4D.encode_images)
         return embeds, P.anchor_prefix_cache(model, p, o["input_ids"], embeds, prefix_length)
 
@@ -148,8 +149,10 @@ def time_variant(spec: str, args, references: dict, result: dict, save=lambda: N
         cache = jax.jit(anchor_cache)(params, obs)
         act_cached = jax.jit(cached)
         medc, p90c, _, compile_c, chunk_c = _time_call(act_cached, (params, obs), args.iters, cache)
-        result.update(cached_median_ms=medc, cached_p90_ms=p90c, cached_compile_s=compile_c, prefix_tokens=prefix_length)
-        result.update({f"cached_{k}": v for k, v in _compare(references, (base_key, b, "cached"), spec, chunk_c).items()})
+        result.update(cached_median_ms=medc, cached_p90_ms=p90c, cached_compile_s=compile_c,
+                      prefix_tokens=prefix_length)
+        result.update({f"cached_{k}": v
+                       for k, v in _compare(references, (base_key, b, "cached"), spec, chunk_c).items()})
         print(f"{spec}: with the anchor's embeddings and decoder prefix cached ({prefix_length} of "
               f"{result['prompt_tokens']} prompt tokens): median {medc:.1f} ms, p90 {p90c:.1f} ms", flush=True)
         save()
@@ -177,7 +180,8 @@ def _time_whole_call(spec, result, references, base_key, act, one_step, params, 
         print(f"{spec}: 1 step {med1:.1f} ms -> {per_step:.2f} ms per DDIM step, conditioning {med1 - per_step:.1f} ms",
               flush=True)
     if args.profile:
-        result["profile_full"] = _profile(act, (params, obs), (), args, f"{slug}_full", f"{spec}, batch {b}: the whole call")
+        result["profile_full"] = _profile(act, (params, obs), (), args, f"{slug}_full",
+                                          f"{spec}, batch {b}: the whole call")
         save()
 
 
@@ -234,7 +238,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", default="anchor4d,anchor",
                         help="comma-separated variants, each optionally ':unscanned' or ':unrolled' and '+' options "
-                             f"({', '.join(INFERENCE_OPTIONS)}), for example anchor4d:unrolled or anchor4d+flash+unscan")
+                             f"({', '.join(INFERENCE_OPTIONS)}), for example anchor4d:unrolled or "
+                             "anchor4d+flash+unscan")
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--out", default=None)
     parser.add_argument("--flax-init", action="store_true",
@@ -242,11 +247,13 @@ def main(argv=None):
     parser.add_argument("--breakdown", action="store_true",
                         help="also time one DDIM step, which splits the call into conditioning and per-step head cost")
     parser.add_argument("--cached", action="store_true",
-                        help="also time the call with the anchor's ViT embeddings and decoder prefix cached (eval steps after the first)")
+                        help="also time the call with the anchor's ViT embeddings and decoder prefix cached "
+                             "(eval steps after the first)")
     parser.add_argument("--tiny", action="store_true", help="tiny sizes, to smoke-test on a CPU")
     parser.add_argument("--tokenizer", default="",
-                        help="'byte' or a tokenizer directory (e.g. built by python -m anchorvla_jax.weights.qwen_tokenizer"
-                             "); the prompt length is derived from it (default: the byte tokenizer)")
+                        help="'byte' or a tokenizer directory (e.g. built by python -m "
+                             "anchorvla_jax.weights.qwen_tokenizer); the prompt length is derived from it "
+                             "(default: the byte tokenizer)")
     parser.add_argument("--batch", type=int, default=1, help="observations per call (the evaluation's is 96)")
     parser.add_argument("--flops", action="store_true",
                         help="print XLA's FLOP estimate of each call instead of timing it (abstract weights, layers "
@@ -259,7 +266,8 @@ def main(argv=None):
                              "(benchmarks/trace_summary.py) into DIR")
     parser.add_argument("--profile-calls", type=int, default=5)
     parser.add_argument("--cached-only", action="store_true",
-                        help="with --cached, time only the cached call (what an evaluation makes at every step but the first)")
+                        help="with --cached, time only the cached call (what an evaluation makes at every step "
+                             "but the first)")
     args = parser.parse_args(argv)
     results = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,
                "batch": args.batch, "param_dtype": args.param_dtype}

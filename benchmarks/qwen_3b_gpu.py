@@ -53,7 +53,8 @@ def median_ms(fn, warmup=3, iters=20):
 def errors(ours, theirs, valid) -> dict:
     """max |ours - theirs| / max |theirs| and ||ours - theirs|| / ||theirs|| over the valid tokens."""
     a, b = np.asarray(ours, np.float64)[valid], np.asarray(theirs, np.float64)[valid]
-    return {"max": float(np.abs(a - b).max() / np.abs(b).max()), "fro": float(np.linalg.norm(a - b) / np.linalg.norm(b))}
+    return {"max": float(np.abs(a - b).max() / np.abs(b).max()),
+            "fro": float(np.linalg.norm(a - b) / np.linalg.norm(b))}
 
 
 def bf16_forward(config, impl, param_dtype, grid):
@@ -165,7 +166,8 @@ def main():
     del state
     model32 = q.Qwen2_5_VLModel(config)
     grid = inputs["image_grid_thw"]
-    fwd32 = jax.jit(lambda p, i, m, pv: model32.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=grid))
+    fwd32 = jax.jit(lambda p, i, m, pv: model32.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv,
+                                                      image_grid_thw=grid))
     ours32 = np.asarray(fwd32(params32, batch["input_ids"], batch["attention_mask"], pix["pixel_values"]))
     err32 = errors(ours32, theirs, valid)
     print(f"float32 relative error {err32['max']:.3e} (Frobenius {err32['fro']:.3e})", flush=True)
@@ -176,7 +178,8 @@ def main():
     jax.config.update("jax_default_matmul_precision", "default")
     dev_inputs = [jax.device_put(x) for x in (batch["input_ids"], batch["attention_mask"], pix["pixel_values"])]
     err = errors(bf16_forward(config, "xla", "float32", grid)(params32, *dev_inputs).astype(jnp.float32), theirs, valid)
-    results["bf16_compute_fp32_weights_rel_err"], results["bf16_compute_fp32_weights_rel_err_fro"] = err["max"], err["fro"]
+    results["bf16_compute_fp32_weights_rel_err"], results["bf16_compute_fp32_weights_rel_err_fro"] = (
+        err["max"], err["fro"])
     print(f"ours bf16 compute, float32 weights: rel err {err['max']:.3e} (Frobenius {err['fro']:.3e})", flush=True)
     save()
 
@@ -185,7 +188,8 @@ def main():
     del params32
     for impl in args.impls.split(",") if jax.default_backend() == "gpu" else ("xla",):
         try:
-            err16, med, p90 = time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, args.iters, args.warmup)
+            err16, med, p90 = time_bf16(config, impl, params16, dev_inputs, grid, theirs, valid, args.iters,
+                                        args.warmup)
         except Exception as e:  # one attention implementation failing still leaves the other's figures
             results[f"bf16_{impl}_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
             print(f"ours bf16 attention={impl}: FAILED {results[f'bf16_{impl}_error']}", flush=True)

@@ -72,7 +72,8 @@ def bundle(work: pathlib.Path, out: pathlib.Path) -> dict:
     for table in sorted(p for p in files if p.suffix == ".md" and not _is_trace(p)):
         lines += [f"<!-- {table.relative_to(work)} -->", table.read_text(), ""]
     if left:
-        lines += ["Raw traces left behind (over the return budget): " + ", ".join(str(p.relative_to(work)) for p in left), ""]
+        lines += ["Raw traces left behind (over the return budget): "
+                  + ", ".join(str(p.relative_to(work)) for p in left), ""]
     _atomic(out / "summary.md", lambda p: p.write_text("\n".join(lines)))
 
     def write_results(p):

@@ -237,19 +237,22 @@ def to_markdown(summary: dict, title: str) -> str:
     lines.append(f"Device: {', '.join(summary['device_processes']) or '?'}; {summary['kernel_events']} kernels "
                  f"({summary['distinct_kernels']} distinct), {summary['kernel_time_ms']:.2f} ms of kernel time, "
                  f"{summary['busy_ms']:.2f} ms busy. Idle: **{idle['idle_ms']:.2f} of {idle['wall_ms']:.2f} ms "
-                 f"({idle['idle_share']:.1%})**; between the first and last kernel {idle['between_kernels_idle_ms']:.2f} ms "
+                 f"({idle['idle_share']:.1%})**; between the first and last kernel "
+                 f"{idle['between_kernels_idle_ms']:.2f} ms "
                  f"in {idle['gaps_over_10us']} gaps over 10 us ({idle['gaps_over_100us']} over 100 us).")
     lines += ["", "| window | wall ms | busy ms | idle ms | idle | kernels |", "|---|---|---|---|---|---|"]
-    lines += [f"| {w['window']} | {w['wall_ms']:.3f} | {w['busy_ms']:.3f} | {w['idle_ms']:.3f} | {w['idle_share']:.1%} | "
-              f"{w['kernels']} |" for w in summary["windows"]]
+    lines += [f"| {w['window']} | {w['wall_ms']:.3f} | {w['busy_ms']:.3f} | {w['idle_ms']:.3f} | "
+              f"{w['idle_share']:.1%} | {w['kernels']} |" for w in summary["windows"]]
     lines += ["", "| kernel class | count | total ms | share |", "|---|---|---|---|"]
-    lines += [f"| {r['name']} | {r['count']} | {r['total_ms']:.3f} | {r['share']:.1%} |" for r in summary["kernel_classes"]]
+    lines += [f"| {r['name']} | {r['count']} | {r['total_ms']:.3f} | {r['share']:.1%} |"
+              for r in summary["kernel_classes"]]
     lines += ["", "| top kernels | count | total ms | share | mean us |", "|---|---|---|---|---|"]
     lines += [f"| `{_short(r['name'])}` | {r['count']} | {r['total_ms']:.3f} | {r['share']:.1%} | {r['mean_us']:.1f} |"
               for r in summary["top_kernels"]]
     if summary.get("top_hlo_ops"):
         lines += ["", "| top HLO ops (XLA Ops line) | count | total ms |", "|---|---|---|"]
-        lines += [f"| `{_short(r['name'])}` | {r['count']} | {r['total_ms']:.3f} |" for r in summary["top_hlo_ops"][:15]]
+        lines += [f"| `{_short(r['name'])}` | {r['count']} | {r['total_ms']:.3f} |"
+                  for r in summary["top_hlo_ops"][:15]]
     lines += ["", "| largest idle gaps (ms) | window | after kernel | before kernel |", "|---|---|---|---|"]
     lines += [f"| {g['ms']:.3f} | {g['window']} | `{_short(g['after'] or '-')}` | `{_short(g['before'] or '-')}` |"
               for g in summary["largest_gaps"]]

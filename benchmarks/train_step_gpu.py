@@ -11,9 +11,10 @@ as configured). One synthetic batch in the BridgeData V2 layout sits on the devi
 the device's, not the host loader's (docs/benchmarks.md has the loader's).
 
 Batch sizes are tried in the order given, largest first; the first that runs ends the search (`--all-sizes` times all;
-`--fit` times all and then searches for the largest batch that fits from a line through the compiled memories). Each is compiled ahead of time first; one whose compiled
-memory (temporaries + arguments + outputs not aliased to the donated state) exceeds what the device
-has free is skipped without running, and an out-of-memory error at run time moves on to the next.
+`--fit` times all and then searches for the largest batch that fits from a line through the compiled memories).
+Each is compiled ahead of time first; one whose compiled memory (temporaries + arguments + outputs not aliased
+to the donated state) exceeds what the device has free is skipped without running, and an out-of-memory error at
+run time moves on to the next.
 `--deadline-s` stops trying new sizes once that much wall time has gone.
 
 `--update` also measures the optimizer half of the step alone (`training.train_step.guarded_update`: gradient
@@ -151,13 +152,15 @@ def measure_update(ts, shardings, state, steps: int) -> dict:
     with jax.set_mesh(ts.mesh):
         compiled = fn.lower(abstract.params, abstract.opt_state, grads).compile()
     cost = xla_cost(compiled)
-    result = {"compile_s": time.perf_counter() - t0, "xla_flops": cost["flops"], "xla_bytes_accessed": cost["bytes_accessed"],
+    result = {"compile_s": time.perf_counter() - t0, "xla_flops": cost["flops"],
+              "xla_bytes_accessed": cost["bytes_accessed"],
               "trainable_params": ts.meta["parameter_counts"][TRAIN]}
     result["bytes_per_trainable_param"] = result["xla_bytes_accessed"] / max(result["trainable_params"], 1)
     if state is None:
         return result
     with jax.set_mesh(ts.mesh):
-        zeros = jax.jit(lambda p: jax.tree_util.tree_map(jnp.zeros_like, p), out_shardings=shardings.params)(state.params)
+        zeros = jax.jit(lambda p: jax.tree_util.tree_map(jnp.zeros_like, p),
+                        out_shardings=shardings.params)(state.params)
         params, opt_state = state.params, state.opt_state
         times = []
         for i in range(steps + 2):  # two warm-up calls
@@ -229,7 +232,8 @@ def predict_largest_fit(runs: list[dict], multiple: int, safety: float = 0.97) -
     budget = min(free) * safety
     low, high = bracket(runs)
     low = low or 0
-    fit = {"gib_per_sample": float(slope), "fixed_gib": float(intercept), "budget_gib": float(budget), "next_batch": None}
+    fit = {"gib_per_sample": float(slope), "fixed_gib": float(intercept), "budget_gib": float(budget),
+           "next_batch": None}
     if slope <= 0:
         return fit
     largest = int((budget - intercept) / slope) // multiple * multiple
@@ -257,8 +261,9 @@ def main(argv=None):
                         help="compile against abstract shapes and report the compiled memory (no state is allocated)")
     parser.add_argument("--all-sizes", action="store_true", help="time every size, not only the largest that runs")
     parser.add_argument("--fit", action="store_true",
-                        help="after the sizes given, fit compiled memory against batch size and try the predicted largest "
-                             "batch that fits, until the largest that ran and the smallest refused are --fit-multiple apart")
+                        help="after the sizes given, fit compiled memory against batch size and try the predicted "
+                             "largest batch that fits, until the largest that ran and the smallest refused are "
+                             "--fit-multiple apart")
     parser.add_argument("--fit-multiple", type=int, default=4)
     parser.add_argument("--update", action="store_true",
                         help="also time the optimizer half of the step alone (the batch-independent part) and report "
@@ -266,8 +271,8 @@ def main(argv=None):
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, repeatable (for example --set model.vlm.remat=dots)")
     parser.add_argument("--profile", default=None, metavar="DIR",
-                        help="after timing a batch size, profile --profile-calls more steps and write the reduced tables "
-                             "(benchmarks/trace_summary.py) into DIR")
+                        help="after timing a batch size, profile --profile-calls more steps and write the reduced "
+                             "tables (benchmarks/trace_summary.py) into DIR")
     parser.add_argument("--profile-calls", type=int, default=3)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
@@ -319,7 +324,8 @@ def main(argv=None):
             need = (run.get("temp_gib", 0) + run.get("output_gib", 0) - run.get("alias_gib", 0)) * GIB
             run["free_gib_before"] = None if free is None else free / GIB
             run["need_gib"] = need / GIB
-            print(f"batch {batch_size}: compiled in {run['compile_s']:.0f}s, temporaries {run.get('temp_gib', 0):.1f} GiB, "
+            print(f"batch {batch_size}: compiled in {run['compile_s']:.0f}s, "
+                  f"temporaries {run.get('temp_gib', 0):.1f} GiB, "
                   f"free {run['free_gib_before'] if free is not None else float('nan'):.1f} GiB", flush=True)
             if free is not None and need > free:
                 run["skipped"] = "compiled memory exceeds free device memory"
