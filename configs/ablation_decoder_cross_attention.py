@@ -1,10 +1,12 @@
 """AnchorVLA4D with the spatial tokens injected by cross-attention before the text decoder (Paper Table 4).
 
-`model.injection='decoder_cross_attention'`: the VLM's input embeddings attend to the SE tokens before the Qwen2.5 decoder.
+`model.injection='decoder_cross_attention'`: the VLM's input embeddings attend to the SE tokens before the Qwen2.5
+decoder.
 
 Everything else is `configs/bridge_anchor4d.py` (AdamW 0.9/0.999, lr 2e-5 constant, weight decay 0.01, global batch
 512, bf16, FSDP, same initialisation), for 10k steps: the paper states 4k steps for the anchor-format ablation
-and 10k for the proprioception ablation (Paper §V), not this one's. `--config.train.total_steps=30000` gives the full recipe.
+and 10k for the proprioception ablation (Paper §V), not this one's.
+`--config.train.total_steps=30000` gives the full recipe.
 
 Command (one host, 8 GPUs):
 
@@ -16,7 +18,8 @@ Command (one host, 8 GPUs):
 
 Hardware: 8 x H100 80GB. Run time (derived, at 40% MFU): about 2.6 hours.
 
-Expected outcome: the paper reports 0% average SimplerEnv WidowX success (Paper Table 4: the paper reports that this variant fails). Not yet reproduced with this code.
+Expected outcome: the paper reports 0% average SimplerEnv WidowX success (Paper Table 4: the paper reports that
+this variant fails). Not yet reproduced with this code.
 """
 
 import pathlib

@@ -1,10 +1,13 @@
 """AnchorVLA4D with the spatial tokens injected by cross-attention inside the action head (Paper Table 4).
 
-`model.injection='head_cross_attention'`, `model.head.cross_attention_layers=(7, 15, 23)`: ScaleDP-L blocks 7, 15 and 23 attend to the 1536 SE tokens, projected to the head's width 1024 (the reference's `spatial_attn` option, `CrossAttention(n_emb)`) instead of the SE tokens being concatenated before the pool.
+`model.injection='head_cross_attention'`, `model.head.cross_attention_layers=(7, 15, 23)`: ScaleDP-L blocks 7, 15
+and 23 attend to the 1536 SE tokens, projected to the head's width 1024 (the reference's `spatial_attn` option,
+`CrossAttention(n_emb)`) instead of the SE tokens being concatenated before the pool.
 
 Everything else is `configs/bridge_anchor4d.py` (AdamW 0.9/0.999, lr 2e-5 constant, weight decay 0.01, global batch
 512, bf16, FSDP, same initialisation), for 10k steps: the paper states 4k steps for the anchor-format ablation
-and 10k for the proprioception ablation (Paper §V), not this one's. `--config.train.total_steps=30000` gives the full recipe.
+and 10k for the proprioception ablation (Paper §V), not this one's.
+`--config.train.total_steps=30000` gives the full recipe.
 
 Command (one host, 8 GPUs):
 
@@ -16,7 +19,8 @@ Command (one host, 8 GPUs):
 
 Hardware: 8 x H100 80GB. Run time (derived, at 40% MFU): about 2.6 hours.
 
-Expected outcome: the paper reports 46.9% average SimplerEnv WidowX success (Paper Table 4). Not yet reproduced with this code.
+Expected outcome: the paper reports 46.9% average SimplerEnv WidowX success (Paper Table 4). Not yet reproduced
+with this code.
 """
 
 import pathlib

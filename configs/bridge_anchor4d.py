@@ -2,7 +2,8 @@
 
 Full size: Qwen2.5-VL-3B (initialised from Qwen2.5-VL-3B-Instruct), the 24x768 Any4D spatial encoder (frozen except
 its scale token and two new projections, initialised from the Any4D checkpoint), fusion and ScaleDP-L (initialised
-from DexVLA's ScaleDP-L); 4.41B parameters (`python -m anchorvla_jax.training.summary --config configs/bridge_anchor4d.py`).
+from DexVLA's ScaleDP-L); 4.41B parameters
+(`python -m anchorvla_jax.training.summary --config configs/bridge_anchor4d.py`).
 AdamW (0.9, 0.999), lr 2e-5 constant, weight decay 0.01, no gradient clipping, global batch 512, 30k steps, bf16
 compute with fp32 master weights, parameters and optimizer state sharded FSDP over every device.
 
@@ -67,5 +68,6 @@ def get_config():
     t.keep_checkpoints = 3
     t.seed = 42
 
-    c.mesh.data, c.mesh.fsdp, c.mesh.tensor = 1, -1, 1  # FSDP over all devices: 4.4B params + Adam do not fit replicated
+    # FSDP over all devices: 4.4B params + Adam do not fit replicated
+    c.mesh.data, c.mesh.fsdp, c.mesh.tensor = 1, -1, 1
     return c

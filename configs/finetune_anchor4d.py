@@ -36,7 +36,9 @@ def get_config():
     for key in ("vlm_path", "scaledp_path", "any4d_path", "mapanything_path"):
         c.init[key] = ""
     c.init.checkpoint_path = "/path/to/pretrain_workdir/checkpoints"
-    c.data.datasets = [dict(store_dir="/path/to/bridge_simpler_tasks_store", split="train", weight=1.0, name="bridge_tasks")]
+    c.data.datasets = [
+        dict(store_dir="/path/to/bridge_simpler_tasks_store", split="train", weight=1.0, name="bridge_tasks")
+    ]
     o = c.optimizer
     o.schedule = "cosine"
     o.warmup_fraction = 0.1
