@@ -60,7 +60,8 @@ def test_summary_counts_kernels_busy_time_and_gaps():
     assert (top["name"], top["count"], top["total_ms"]) == ("sm90_xmma_gemm_bf16", 3, pytest.approx(0.080))
     assert top["share"] == pytest.approx(80 / 110, abs=1e-4)
     classes = {r["name"]: r["total_ms"] for r in s["kernel_classes"]}
-    assert classes["matrix product"] == pytest.approx(0.080) and classes["copy / transpose / slice"] == pytest.approx(0.010)
+    assert (classes["matrix product"] == pytest.approx(0.080)
+            and classes["copy / transpose / slice"] == pytest.approx(0.010))
     # Windows are the annotated calls: call 0 idles 0-10, 50-70, 80-100 (50 us of 100), call 1 200-210, 260-300.
     w0, w1 = s["windows"]
     assert (w0["idle_ms"], w1["idle_ms"]) == (pytest.approx(0.050), pytest.approx(0.050))

@@ -30,8 +30,11 @@ def test_update_alone_reads_the_state_once_and_keeps_frozen_groups():
     # AdamW must at least read params, gradient and two moments and write three of them: 28 bytes per float32
     # parameter; the frozen groups' buffers must not be counted as trainable.
     assert abstract["bytes_per_trainable_param"] >= 28
-    n_trainable = sum(x.size for x, lbl in zip(jax.tree_util.tree_leaves(loop.abstract_train_state(ts, shardings).params),
-                                               labels) if lbl != FROZEN)
+    n_trainable = sum(
+        x.size
+        for x, lbl in zip(jax.tree_util.tree_leaves(loop.abstract_train_state(ts, shardings).params), labels)
+        if lbl != FROZEN
+    )
     assert abstract["trainable_params"] == n_trainable
 
     with jax.set_mesh(ts.mesh):

@@ -156,7 +156,9 @@ def test_repeat_last_padding_repeats_the_last_valid_row(fixture_store):
         if num_valid < 5:
             padded += 1
             assert not sample["action_chunk"][num_valid:].any()
-            np.testing.assert_array_equal(other[num_valid:], np.repeat(other[num_valid - 1:num_valid], 5 - num_valid, 0))
+            np.testing.assert_array_equal(
+                other[num_valid:], np.repeat(other[num_valid - 1:num_valid], 5 - num_valid, 0)
+            )
     assert padded == 25 * 4  # t = 5..8 of each 10-step episode run past the last action (t = 8)
 
 

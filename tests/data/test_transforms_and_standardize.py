@@ -40,8 +40,10 @@ def test_standardize_episode_defaults_and_options():
     np.testing.assert_array_equal(out["action_valid"], [False, True, True, False])
     np.testing.assert_array_equal(out["is_sample"], [False, True, True, False])
 
-    recorded = standardize_episode(state, raw, ["go"] * 4, StandardizeConfig(relabel_actions_from_state=False,
-                                                                             drop_first_step=False, drop_last_step=False))
+    recorded = standardize_episode(
+        state, raw, ["go"] * 4,
+        StandardizeConfig(relabel_actions_from_state=False, drop_first_step=False, drop_last_step=False),
+    )
     np.testing.assert_array_equal(recorded["action"][:, 0], raw[:, 0])
     assert recorded["is_sample"].all()
     unlabeled = standardize_episode(state, raw, [""] * 4, StandardizeConfig())

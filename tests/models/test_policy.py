@@ -41,7 +41,9 @@ def data_batch(batch_size=2, seed=0, anchors=1):
     rng = np.random.default_rng(seed)
     anchor_shape = (batch_size, IMAGE, IMAGE, 3) if anchors == 1 else (batch_size, anchors, IMAGE, IMAGE, 3)
     return {
-        "instruction": np.array(["put the spoon on the towel", "put carrot on plate"][:batch_size] * (batch_size // 2 or 1))[:batch_size],
+        "instruction": np.array(
+            ["put the spoon on the towel", "put carrot on plate"][:batch_size] * (batch_size // 2 or 1)
+        )[:batch_size],
         "anchor_image": rng.integers(0, 256, anchor_shape, dtype=np.uint8),
         "current_image": rng.integers(0, 256, (batch_size, IMAGE, IMAGE, 3), dtype=np.uint8),
         "state": rng.uniform(-1, 1, (batch_size, 7)).astype(np.float32),
@@ -78,7 +80,9 @@ def test_overfits_one_batch_and_samples_land_on_the_targets(variant):
     labels = opt.trainable_labels(params)
     steps = 800
     tx = opt.make_optimizer(
-        opt.OptimizerConfig(learning_rate=3e-3, weight_decay=0.0, total_steps=steps, schedule="cosine", warmup_fraction=0.05),
+        opt.OptimizerConfig(
+            learning_rate=3e-3, weight_decay=0.0, total_steps=steps, schedule="cosine", warmup_fraction=0.05
+        ),
         labels,
     )
     step = jax.jit(make_train_step(lambda p, b, r: P.loss_fn(model, p, b, r), tx, labels), donate_argnums=0)
@@ -124,8 +128,12 @@ def test_spatial_encoder_removed_at_inference_does_not_depend_on_its_parameters(
     # ...while the default variant does depend on them
     config_on = tiny_config("anchor4d")
     _, params_on, sample_on = built(config_on)
-    perturbed_on = {**params_on, "spatial_encoder": jax.tree_util.tree_map(lambda x: x + 1.0, params_on["spatial_encoder"])}
-    assert float(jnp.abs(sample_on(params_on, batch, jax.random.PRNGKey(0)) - sample_on(perturbed_on, batch, jax.random.PRNGKey(0))).max()) > 1e-5
+    perturbed_on = {
+        **params_on, "spatial_encoder": jax.tree_util.tree_map(lambda x: x + 1.0, params_on["spatial_encoder"])
+    }
+    assert float(jnp.abs(
+        sample_on(params_on, batch, jax.random.PRNGKey(0)) - sample_on(perturbed_on, batch, jax.random.PRNGKey(0))
+    ).max()) > 1e-5
 
 
 def test_frozen_spatial_encoder_receives_no_update_but_its_adapters_do():
@@ -154,15 +162,24 @@ def test_frozen_spatial_encoder_receives_no_update_but_its_adapters_do():
 @pytest.mark.parametrize(
     "overrides",
     [
-        dict(injection="head_cross_attention", head=ScaleDPConfig(depth=3, width=32, num_heads=2, cross_attention_layers=(0, 2), context_dim=64)),
+        dict(
+            injection="head_cross_attention",
+            head=ScaleDPConfig(depth=3, width=32, num_heads=2, cross_attention_layers=(0, 2), context_dim=64),
+        ),
         dict(injection="decoder_cross_attention"),
         dict(
             anchor_format="stride_20", num_cameras=3, anchor_cameras=1, image_width=84, mask_padded_actions=True,
             head=ScaleDPConfig(depth=2, width=32, num_heads=2, action_dim=12, horizon=50),
-            fusion=FusionConfig(token_dim=64, hidden_dim=64, combine_out_dim=64, head_width=32, state_dim=12, use_state=False),
+            fusion=FusionConfig(
+                token_dim=64, hidden_dim=64, combine_out_dim=64, head_width=32, state_dim=12, use_state=False
+            ),
         ),
     ],
-    ids=["head_cross_attention", "decoder_cross_attention", "stride20_three_cameras_one_anchored_56x84_12d_horizon50_no_proprio"],
+    ids=[
+        "head_cross_attention",
+        "decoder_cross_attention",
+        "stride20_three_cameras_one_anchored_56x84_12d_horizon50_no_proprio",
+    ],
 )
 def test_variants_build_train_and_sample(overrides):
     config = tiny_config("anchor4d", **overrides)
@@ -182,7 +199,9 @@ def test_variants_build_train_and_sample(overrides):
     }
     loss, aux = jax.jit(lambda p, x, r: P.loss_fn(model, p, x, r))(params, batch, jax.random.PRNGKey(0))
     assert np.isfinite(float(loss)) and np.isfinite(float(aux["x0_error"]))
-    actions = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))(params, observation(batch), jax.random.PRNGKey(1))
+    actions = jax.jit(lambda p, o, r: P.sample_actions(model, p, o, r))(
+        params, observation(batch), jax.random.PRNGKey(1)
+    )
     assert actions.shape == (b, config.head.horizon, config.head.action_dim)
     assert np.all(np.abs(np.asarray(actions)) <= 1.0 + 1e-6)  # clip_sample keeps x0 in [-1, 1]
 
@@ -224,7 +243,9 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
     assert real_tree == fast_tree
     kernels = []
     for (path, a), (_, b) in zip(real_leaves, fast_leaves):
-        assert a.shape == b.shape and a.dtype == b.dtype, (jax.tree_util.keystr(path), a.shape, b.shape, a.dtype, b.dtype)
+        assert a.shape == b.shape and a.dtype == b.dtype, (
+            jax.tree_util.keystr(path), a.shape, b.shape, a.dtype, b.dtype
+        )
         name = path[-1].key
         values = np.asarray(b, np.float32)
         if name == "scale":
@@ -233,7 +254,9 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
             assert np.all(values == 0.0), jax.tree_util.keystr(path)
         elif values.size >= 1000:
             kernels.append(values.std())
-            assert abs(values.mean()) < 0.005 and np.abs(values).max() <= 0.05 * 3 ** 0.5 * 1.01, jax.tree_util.keystr(path)
+            assert abs(values.mean()) < 0.005 and np.abs(values).max() <= 0.05 * 3 ** 0.5 * 1.01, (
+                jax.tree_util.keystr(path)
+            )
     assert kernels and all(0.048 < s < 0.052 for s in kernels), kernels
     assert not np.array_equal(np.asarray(P.timing_params(model, seed=2, std=0.05)["head"]["pos_embed"]),
                               np.asarray(fast["head"]["pos_embed"])), "the seed should change the values"
@@ -262,7 +285,9 @@ def test_cached_anchor_prefix_gives_the_whole_prompt_pass(scan):
     config = tiny_config("anchor4d")  # the tiny preset's decoder layers are unscanned, without remat
     assert not config.vlm.text_stack.scan
     if scan:
-        config = tiny_config("anchor4d", vlm=config.vlm.replace(text_stack=layers.StackOptions(scan=True, remat="full")))
+        config = tiny_config(
+            "anchor4d", vlm=config.vlm.replace(text_stack=layers.StackOptions(scan=True, remat="full"))
+        )
     model, params, _ = built(config)
     prompts = PromptBuilder(config)
     batch = observation(model_batch(config, data_batch(), prompts))
@@ -277,8 +302,9 @@ def test_cached_anchor_prefix_gives_the_whole_prompt_pass(scan):
     assert prefix["hidden"].shape == (2, p, text.hidden_size)
 
     def condition(prefix):
-        cond, _, _ = model.apply(variables, batch["input_ids"], batch["attention_mask"], batch["images"], batch["state"],
-                                 image_embeds=embeds, prefix=prefix, method=P.AnchorVLA4D.condition)
+        cond, _, _ = model.apply(variables, batch["input_ids"], batch["attention_mask"], batch["images"],
+                                 batch["state"], image_embeds=embeds, prefix=prefix,
+                                 method=P.AnchorVLA4D.condition)
         return np.asarray(cond)
 
     whole, cached = condition(None), condition(prefix)
@@ -337,4 +363,6 @@ def test_kernels_cast_once_are_what_each_dense_layer_computes():
     dense = layers.Dense(16, dtype=jnp.bfloat16)
     w = dense.init(jax.random.PRNGKey(0), x)
     w_cast = jax.tree_util.tree_map(lambda a: a.astype(jnp.bfloat16) if a.ndim == 2 else a, w)
-    np.testing.assert_array_equal(np.asarray(dense.apply(w_cast, x), np.float32), np.asarray(dense.apply(w, x), np.float32))
+    np.testing.assert_array_equal(
+        np.asarray(dense.apply(w_cast, x), np.float32), np.asarray(dense.apply(w, x), np.float32)
+    )

@@ -25,7 +25,8 @@ def saved(tmp_path_factory):
 def test_round_trip_through_hf_layout(saved):
     config, params, path = saved
     model, loaded = qw.load_pretrained(path)
-    assert model.config.text == config.text and model.config.vision == config.vision and model.config.tokens == config.tokens
+    assert (model.config.text == config.text and model.config.vision == config.vision
+            and model.config.tokens == config.tokens)
     jax.tree_util.tree_map(np.testing.assert_array_equal, loaded, params)
 
 

@@ -56,9 +56,11 @@ def test_anchor_prompt_layout_with_real_ids():
     for s, e in zip(starts, ends):
         assert e - s - 1 == 64 and all(x == t.image_pad for x in ids[s + 1 : e])
     text = tok.decode(ids)
-    assert text.startswith("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\ngiving initial state <|vision_start|>")
+    assert text.startswith("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n"
+                           "<|im_start|>user\ngiving initial state <|vision_start|>")
     assert "<|vision_end|>, and current state <|vision_start|>" in text
-    assert text.endswith("<|vision_end|>\nput carrot on plate<|im_end|>\n<|im_start|>assistant\n<|id_151679|><|im_end|>")
+    assert text.endswith("<|vision_end|>\nput carrot on plate<|im_end|>\n"
+                         "<|im_start|>assistant\n<|id_151679|><|im_end|>")
     vanilla = q.vanilla_prompt_ids(tok, "put carrot on plate")
     assert vanilla.count(t.vision_start) == 1 and vanilla.count(t.image_pad) == 64
 

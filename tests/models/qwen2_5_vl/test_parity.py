@@ -37,7 +37,8 @@ def make_hf_checkpoint(config: q.Config, path, seed: int, weight_std: float = 0.
     model = transformers.Qwen2_5_VLForConditionalGeneration(hf_config).eval()
     with torch.no_grad():
         for name, p in model.named_parameters():
-            if name.endswith("norm.weight") or "layernorm" in name or "norm1" in name or "norm2" in name or "ln_q" in name:
+            if (name.endswith("norm.weight") or "layernorm" in name or "norm1" in name or "norm2" in name
+                    or "ln_q" in name):
                 p.copy_(1.0 + norm_std * torch.randn_like(p))
             else:
                 p.copy_(weight_std * torch.randn_like(p))
@@ -116,7 +117,10 @@ def test_hidden_states_and_positions_match_transformers(tiny, case):
     assert rel_err(ours, theirs, valid) <= FP32_TOL
     if "image_grid_thw" in inputs:
         pos_theirs, deltas_theirs = hf_rope_index(tiny["hf"], inputs)
-        pos_ours, deltas_ours = tiny["model"].apply({"params": tiny["params"]}, inputs["input_ids"], inputs["image_grid_thw"], inputs["attention_mask"], method=q.Qwen2_5_VLModel.position_ids)
+        pos_ours, deltas_ours = tiny["model"].apply(
+            {"params": tiny["params"]}, inputs["input_ids"], inputs["image_grid_thw"], inputs["attention_mask"],
+            method=q.Qwen2_5_VLModel.position_ids,
+        )
         np.testing.assert_array_equal(np.asarray(pos_ours), pos_theirs)
         np.testing.assert_array_equal(np.asarray(deltas_ours), deltas_theirs)
 
@@ -140,7 +144,9 @@ def test_rope_index_with_left_padding_and_mixed_image_sizes(tiny):
     inputs = {"input_ids": input_ids, "attention_mask": mask, "image_grid_thw": grids}
     pos_theirs, deltas_theirs = hf_rope_index(tiny["hf"], inputs)
     pos_ours, deltas_ours = jax.jit(
-        lambda i, m: q.get_rope_index(i, grids, image_token_id=config.tokens.image_pad, spatial_merge_size=2, attention_mask=m)
+        lambda i, m: q.get_rope_index(
+            i, grids, image_token_id=config.tokens.image_pad, spatial_merge_size=2, attention_mask=m
+        )
     )(input_ids, mask)
     np.testing.assert_array_equal(np.asarray(pos_ours), pos_theirs)
     np.testing.assert_array_equal(np.asarray(deltas_ours), deltas_theirs)
@@ -170,9 +176,11 @@ def test_real_3b_layer_pattern_scanned_and_rematerialised(tmp_path):
     assert params["language_model"]["layers"]["layers"]["q_proj"]["kernel"].shape[0] == 36
     inputs = build_inputs(config, ["put carrot on plate"], (224, 224, 3), np.random.default_rng(5), "anchor")
     theirs = hf_hidden(hf_model, inputs)
-    ours = jax.jit(lambda p, i, m, pv: model.apply({"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=inputs["image_grid_thw"]))(
-        params, inputs["input_ids"], inputs["attention_mask"], inputs["pixel_values"]
-    )
+    ours = jax.jit(
+        lambda p, i, m, pv: model.apply(
+            {"params": p}, input_ids=i, attention_mask=m, pixel_values=pv, image_grid_thw=inputs["image_grid_thw"]
+        )
+    )(params, inputs["input_ids"], inputs["attention_mask"], inputs["pixel_values"])
     assert rel_err(ours, theirs, inputs["attention_mask"].astype(bool)) <= FP32_TOL
 
 
@@ -180,7 +188,9 @@ def test_export_loads_in_transformers_with_the_same_outputs(tiny, tmp_path):
     config = tiny["model"].config
     qw.save_pretrained(tiny["params"], config, tmp_path, max_shard_bytes=200_000)  # force several shards
     assert (tmp_path / "model.safetensors.index.json").exists()
-    reloaded = transformers.Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path, attn_implementation="eager").eval()
+    reloaded = transformers.Qwen2_5_VLForConditionalGeneration.from_pretrained(
+        tmp_path, attn_implementation="eager"
+    ).eval()
     inputs = build_inputs(config, ["put the spoon on the towel"], (112, 112, 3), np.random.default_rng(7), "anchor")
     np.testing.assert_allclose(hf_hidden(reloaded, inputs), hf_hidden(tiny["hf"], inputs), rtol=0, atol=1e-5)
     # and our own loader reads the sharded export back to the same tree

@@ -36,8 +36,10 @@ def test_flash_layout_with_and_without_a_cached_prefix_equals_the_masks():
         return text.collect_kv(sown[text.KV_CACHE], CONFIG.num_hidden_layers)
 
     kv = prefix_kv(params)
-    rest = {impl: np.asarray(jax.jit(d.apply)(params, embeds[:, past:], cos[:, past:], sin[:, past:], mask[:, past:], kv))
-            for impl, d in decoders.items()}
+    rest = {
+        impl: np.asarray(jax.jit(d.apply)(params, embeds[:, past:], cos[:, past:], sin[:, past:], mask[:, past:], kv))
+        for impl, d in decoders.items()
+    }
     np.testing.assert_allclose(rest["flash"][valid[:, past:]], rest["xla"][valid[:, past:]], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(rest["flash"][valid[:, past:]], whole["xla"][:, past:][valid[:, past:]],
                                rtol=1e-5, atol=1e-5)

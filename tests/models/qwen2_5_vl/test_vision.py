@@ -13,7 +13,9 @@ from anchorvla_jax.models.qwen2_5_vl import vision
 
 # 112 x 112 images (8 x 8 patches) with 56-pixel windows: four windows of 16 patches per frame, so the blocked
 # layout differs from whole-frame attention; blocks 1 and 3 attend over the whole frame.
-CONFIG = dataclasses.replace(qconfig.Config.preset("tiny").vision, window_size=56, depth=4, fullatt_block_indexes=(1, 3))
+CONFIG = dataclasses.replace(
+    qconfig.Config.preset("tiny").vision, window_size=56, depth=4, fullatt_block_indexes=(1, 3)
+)
 GRID = np.array([[1, 8, 8], [1, 8, 8]])
 
 
