@@ -263,7 +263,8 @@ def test_timing_params_have_the_init_layout_without_compiling_the_model():
                               np.asarray(fast["head"]["pos_embed"])), "the seed should change the values"
     # The same leaves placed by a given sharding tree, and the sampler runs on them.
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    placed = random_params.timing_params(model, seed=1, std=0.05, shardings=jax.tree_util.tree_map(lambda _: device, real))
+    placed = random_params.timing_params(model, seed=1, std=0.05,
+                                         shardings=jax.tree_util.tree_map(lambda _: device, real))
     assert all(x.sharding == device for x in jax.tree_util.tree_leaves(placed))
     # Batch 4: the shapes the overfitting test sampled at, so the compiled sampler is shared.
     batch = model_batch(config, data_batch(4), PromptBuilder(config))
