@@ -9,11 +9,13 @@ combination before anything is compiled.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import inspect
 import json
 import os
 import pathlib
 import re
+import typing
 from typing import Any
 
 import ml_collections
@@ -27,6 +29,7 @@ from anchorvla_jax.models.fusion import FusionConfig
 from anchorvla_jax.models.layers import StackOptions
 from anchorvla_jax.models.policy import PolicyConfig
 from anchorvla_jax.models.spatial_encoder import SpatialEncoderConfig
+from anchorvla_jax.training.loop import LoopConfig
 from anchorvla_jax.training.optimizer import OptimizerConfig
 
 
@@ -141,32 +144,12 @@ def base_config() -> ml_collections.ConfigDict:
     sd.weight = 1.0  # sampling weight in the data mixture
     sd.backend = "auto"  # physics: auto (MuJoCo's C engine on a CPU host, else MJX), mujoco or mjx
 
-    c.optimizer = o = ml_collections.ConfigDict()
-    o.learning_rate = 2e-5  # peak learning rate (AdamW)
-    o.schedule = "constant"  # constant or cosine (after the warm-up)
-    o.warmup_fraction = 0.0  # linear warm-up over this fraction of train.total_steps
-    o.final_lr_fraction = 0.0  # cosine: the last step's rate as a fraction of the peak
-    o.weight_decay = 0.01  # AdamW's decoupled weight decay
-    o.b1, o.b2, o.eps = 0.9, 0.999, 1e-8  # Adam's moment decays and epsilon
-    o.grad_clip_norm = ml_collections.FieldReference(None, field_type=float)  # global-norm clip; None: no clip
-    o.mu_dtype = "float32"  # "bfloat16": AdamW's first moment in bf16, half its memory (one-card runs)
-    o.frozen = ()  # extra regexes (the SE's own freezing follows model.spatial_encoder.trainable)
-    o.unfrozen = ()  # regexes of parameters trained although a rule above freezes them
+    # The optimizer's and the loop's keys are declared by their dataclasses (defaults, meanings).
+    c.optimizer = dataclass_section(OptimizerConfig, exclude=("total_steps",))
 
-    c.train = t = ml_collections.ConfigDict()
-    t.workdir = "runs/default"  # checkpoints, metrics, logs; a rerun resumes from here
-    t.total_steps = 30_000  # optimizer steps
+    c.train = t = dataclass_section(LoopConfig)
     t.global_batch_size = 512  # samples per step over all devices and processes
-    t.grad_accum_steps = 1  # micro-batches per step (the batch is split, the gradients summed)
-    t.log_every = 10  # steps between metrics records (and between copies of step results to the host)
-    t.checkpoint_every = 1000  # steps between checkpoints
-    t.keep_checkpoints = 3  # checkpoints kept (older ones are deleted)
-    t.async_checkpoints = True  # write checkpoints while training goes on
-    t.nan_policy = "stop"  # stop | skip
     t.max_truncated_fraction = 0.01  # stop when more of the samples so far had their instruction cut
-    t.seed = 0  # seed of the initialisation and the diffusion noise
-    t.progress_bar = True  # a tqdm bar on the console
-    t.tensorboard = True  # TensorBoard event files beside metrics.jsonl
 
     c.mesh = mesh = ml_collections.ConfigDict()
     mesh.data = -1  # data-parallel axis size; -1: the devices left over by the other axes
@@ -175,16 +158,58 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
-_ALIAS = re.compile(r"^\s*(\w+(?:\.\w+)*) = (\w+) = ml_collections\.ConfigDict\(")
+def dataclass_section(cls: type, exclude: tuple[str, ...] = ()) -> ml_collections.ConfigDict:
+    """A config section with one key per field of the dataclass `cls` (but `exclude`), holding the field's default:
+    the dataclass declares those keys once. A field whose default is None keeps its type (a typed reference), so an
+    override is checked like any other key."""
+    hints = typing.get_type_hints(cls)
+    section = ml_collections.ConfigDict()
+    for field in dataclasses.fields(cls):
+        if field.name in exclude:
+            continue
+        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+        if default is None:
+            kinds = [k for k in typing.get_args(hints[field.name]) if k is not type(None)]
+            default = ml_collections.FieldReference(None, field_type=kinds[0])
+        section[field.name] = default
+    return section
+
+
+def from_section(cls: type, section: ml_collections.ConfigDict, **extra):
+    """The dataclass `cls` from the section's keys that are its fields (lists as tuples) and `extra`."""
+    names = {field.name for field in dataclasses.fields(cls)}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in section.items() if k in names}
+    return cls(**values, **extra)
+
+
+def _field_meanings(cls: type) -> dict[str, str]:
+    """{field: the comment beside or above it in the class's source}."""
+    meanings, above = {}, []
+    for line in inspect.getsource(cls).splitlines():
+        stripped = line.strip()
+        if stripped.startswith("#"):
+            above.append(stripped.lstrip("# ").strip())
+            continue
+        field = re.match(r"^    (\w+): [^=]+=", line)
+        if field:
+            comment = line.partition("  # ")[2].strip()
+            meanings[field.group(1)] = " ".join(above + [comment]).strip()
+        above = []
+    return meanings
+
+
+_ALIAS = re.compile(r"^\s*(\w+(?:\.\w+)*) = (\w+) = (?:ml_collections\.ConfigDict|dataclass_section)\(")
 _ASSIGN = re.compile(r"^\s*(\w+(?:\.\w+)+(?:, \w+(?:\.\w+)+)*) = ")
 
 
 def key_meanings() -> dict[str, str]:
-    """{dotted key: its meaning}: the comment beside or above each key's line in `base_config`, which is where every
-    key is declared, with its default and its meaning, once."""
+    """{dotted key: its meaning}: the comment beside or above each key's line in `base_config`, or, for the sections
+    made from a dataclass (`optimizer`, `train`), beside or above its field: where the key is declared, once."""
     lines = inspect.getsource(base_config).splitlines()
     aliases = {"c": ""}
-    meanings, above = {}, []
+    meanings = {f"optimizer.{k}": v for k, v in _field_meanings(OptimizerConfig).items()}
+    meanings.update({f"train.{k}": v for k, v in _field_meanings(LoopConfig).items()})
+    above = []
     for line in lines:
         stripped = line.strip()
         if stripped.startswith("#"):
@@ -329,13 +354,11 @@ def with_inference_layouts(c: ml_collections.ConfigDict, layouts=()) -> ml_colle
 
 
 def optimizer_config(c: ml_collections.ConfigDict) -> OptimizerConfig:
-    o = c.optimizer
-    return OptimizerConfig(
-        learning_rate=o.learning_rate, schedule=o.schedule, warmup_fraction=o.warmup_fraction,
-        total_steps=c.train.total_steps, final_lr_fraction=o.final_lr_fraction, b1=o.b1, b2=o.b2, eps=o.eps,
-        weight_decay=o.weight_decay, grad_clip_norm=o.grad_clip_norm, frozen=tuple(o.frozen),
-        unfrozen=tuple(o.unfrozen), mu_dtype=o.mu_dtype,
-    )
+    return from_section(OptimizerConfig, c.optimizer, total_steps=c.train.total_steps)
+
+
+def loop_config(c: ml_collections.ConfigDict) -> LoopConfig:
+    return from_section(LoopConfig, c.train)
 
 
 def model_dict(c: ml_collections.ConfigDict) -> dict:
@@ -346,7 +369,8 @@ def model_dict(c: ml_collections.ConfigDict) -> dict:
 def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
     """Every cross-field check, before any compilation; returns the typed model config."""
     policy = policy_config(c.model)
-    optimizer_config(c)
+    optimizer_config(c)  # each typed config checks its own fields (e.g. train.nan_policy in LoopConfig)
+    loop_config(c)
     t = c.train
     if t.global_batch_size < 1 or t.total_steps < 1:
         raise ValueError("train.global_batch_size and train.total_steps must be positive")
@@ -357,8 +381,6 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
         raise ValueError(f"train.max_truncated_fraction must be in [0, 1], got {t.max_truncated_fraction}")
     if c.data.hflip not in HFLIP_MODES:
         raise ValueError(f"data.hflip must be one of {HFLIP_MODES}, got {c.data.hflip!r}")
-    if t.nan_policy not in ("stop", "skip"):
-        raise ValueError(f"train.nan_policy must be 'stop' or 'skip', got {t.nan_policy!r}")
     if len(c.data.cameras) != c.model.num_cameras:
         raise ValueError(f"data.cameras {tuple(c.data.cameras)} names {len(c.data.cameras)} camera(s), but "
                          f"model.num_cameras is {c.model.num_cameras}: name one stored camera per model camera")

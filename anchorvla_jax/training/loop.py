@@ -38,18 +38,22 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclasses.dataclass
 class LoopConfig:
-    total_steps: int
-    workdir: str
-    log_every: int = 10
-    checkpoint_every: int = 500
-    keep_checkpoints: int = 3
-    async_checkpoints: bool = True
-    grad_accum_steps: int = 1
-    nan_policy: str = "stop"  # 'stop' or 'skip'
-    max_skipped_steps: int = 100  # with 'skip': stop after this many
-    seed: int = 0
-    progress_bar: bool = True
-    tensorboard: bool = True
+    """The loop's options; also the declaration of the experiment config's `train.*` keys (`config.base_config`
+    makes that section from these fields: each field's default is the key's default, its comment the key's
+    meaning in `train.py --keys`)."""
+
+    workdir: str = "runs/default"  # checkpoints, metrics, logs; a rerun resumes from here
+    total_steps: int = 30_000  # optimizer steps
+    log_every: int = 10  # steps between metrics records (and between copies of step results to the host)
+    checkpoint_every: int = 1000  # steps between checkpoints
+    keep_checkpoints: int = 3  # checkpoints kept (older ones are deleted)
+    async_checkpoints: bool = True  # write checkpoints while training goes on
+    grad_accum_steps: int = 1  # micro-batches per step (the batch is split, the gradients summed)
+    nan_policy: str = "stop"  # a non-finite step: stop (naming it and the last good checkpoint) or skip
+    max_skipped_steps: int = 100  # with nan_policy skip: stop after this many skipped steps
+    seed: int = 0  # seed of the initialisation and the diffusion noise
+    progress_bar: bool = True  # a tqdm bar on the console
+    tensorboard: bool = True  # TensorBoard event files beside metrics.jsonl
 
     def __post_init__(self):
         if self.nan_policy not in ("stop", "skip"):

@@ -19,21 +19,25 @@ TRAIN, FROZEN = "train", "frozen"
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerConfig:
-    learning_rate: float = 2e-5
-    schedule: str = "constant"  # 'constant' (paper) or 'cosine' (reference scripts: cosine with warmup)
-    warmup_fraction: float = 0.0  # of total_steps; the reference scripts use 0.1
-    total_steps: int = 30_000
-    final_lr_fraction: float = 0.0  # cosine decays to learning_rate * this
-    b1: float = 0.9
-    b2: float = 0.999
-    eps: float = 1e-8
-    weight_decay: float = 0.01
-    grad_clip_norm: float | None = None  # the reference scripts clip at 0.01
+    """AdamW and its schedule; also the declaration of the experiment config's `optimizer.*` keys (all fields but
+    `total_steps`, which is `train.total_steps`): each field's default is the key's default, its comment the key's
+    meaning in `train.py --keys`."""
+
+    learning_rate: float = 2e-5  # peak learning rate (AdamW)
+    schedule: str = "constant"  # constant (the paper) or cosine (the reference scripts), after the warm-up
+    warmup_fraction: float = 0.0  # linear warm-up over this fraction of the steps; the reference scripts use 0.1
+    total_steps: int = 30_000  # the schedule's length (train.total_steps)
+    final_lr_fraction: float = 0.0  # cosine: the last step's rate as a fraction of the peak
+    b1: float = 0.9  # Adam's first-moment decay
+    b2: float = 0.999  # Adam's second-moment decay
+    eps: float = 1e-8  # Adam's epsilon
+    weight_decay: float = 0.01  # AdamW's decoupled weight decay
+    grad_clip_norm: float | None = None  # global-norm gradient clip; None: no clip (the reference scripts: 0.01)
     # AdamW's first moment in bfloat16 halves its memory (7.9 GiB at full size) for one-card runs; the second
     # moment stays float32 (its square-root denominator is where precision matters).
     mu_dtype: str = "float32"
-    frozen: tuple[str, ...] = ()  # regexes over 'a/b/c' parameter paths
-    unfrozen: tuple[str, ...] = ()  # regexes that win over `frozen` (e.g. the SE's new projections)
+    frozen: tuple[str, ...] = ()  # extra regexes of frozen parameter paths (the SE follows its own `trainable`)
+    unfrozen: tuple[str, ...] = ()  # regexes that win over frozen ones (e.g. the SE's new projections)
 
     def __post_init__(self):
         # Numbers that cannot train (a negative or non-finite rate climbs the loss; b >= 1 never forgets; eps <= 0

@@ -29,15 +29,6 @@ from anchorvla_jax.weights import qwen2_5_vl as qw
 log = logging.getLogger(__name__)
 
 
-def loop_config(c: ml_collections.ConfigDict) -> LoopConfig:
-    t = c.train
-    return LoopConfig(
-        total_steps=t.total_steps, workdir=t.workdir, log_every=t.log_every, checkpoint_every=t.checkpoint_every,
-        keep_checkpoints=t.keep_checkpoints, async_checkpoints=t.async_checkpoints, grad_accum_steps=t.grad_accum_steps,
-        nan_policy=t.nan_policy, seed=t.seed, progress_bar=t.progress_bar, tensorboard=t.tensorboard,
-    )
-
-
 def pipeline_config(c: ml_collections.ConfigDict, extra_datasets: list[dict] = (), batch_rows=None):
     """The data pipeline's config from `config.data` and `config.model` (image size, horizon, anchors);
     `batch_rows`: the rows of each global batch this process loads (`sharding.process_batch_rows`)."""
@@ -149,7 +140,7 @@ def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
         meta=meta, flops_per_sample=P.training_flops_per_sample(policy, plain), post_init=post_init,
         host_metrics=truncation.pop_metrics,
     )
-    return setup, loop_config(c)
+    return setup, config_lib.loop_config(c)
 
 
 def _store_instructions(c: ml_collections.ConfigDict, extra_datasets: list[dict]) -> list[str]:

@@ -34,7 +34,8 @@ def test_the_expected_configs_exist():
     expected = {"bridge_vanilla", "bridge_anchor", "bridge_anchor4d", "bridge_anchor4d_reference_scripts",
                 "finetune_anchor4d", "finetune_anchor", "finetune_vanilla", "ablation_se_unfrozen",
                 "ablation_se_removed_at_inference", "ablation_head_cross_attention", "ablation_decoder_cross_attention",
-                "ablation_anchor_previous_3", "ablation_anchor_stride_20", "ablation_no_proprio", "ablation_anchor_first_frame"}
+                "ablation_anchor_previous_3", "ablation_anchor_stride_20", "ablation_no_proprio",
+                "ablation_anchor_first_frame"}
     assert expected <= names, expected - names
 
 
@@ -55,14 +56,16 @@ def test_config_loads_validates_and_documents_itself(path):
 def test_paper_recipes():
     a4d = parse(["--config", str(ROOT / "configs/bridge_anchor4d.py")])
     o, t = a4d.optimizer, a4d.train
-    assert (o.b1, o.b2, o.learning_rate, o.schedule, o.weight_decay, o.grad_clip_norm) == (0.9, 0.999, 2e-5, "constant", 0.01, None)
+    assert (o.b1, o.b2, o.learning_rate, o.schedule, o.weight_decay, o.grad_clip_norm) == (
+        0.9, 0.999, 2e-5, "constant", 0.01, None)
     assert (t.global_batch_size, t.total_steps) == (512, 30_000)
     ref = parse(["--config", str(ROOT / "configs/bridge_anchor4d_reference_scripts.py")]).optimizer
     assert (ref.schedule, ref.warmup_fraction, ref.grad_clip_norm) == ("cosine", 0.1, 0.01)
     ft = parse(["--config", str(ROOT / "configs/finetune_anchor4d.py")])
     assert (ft.optimizer.schedule, ft.train.total_steps, ft.train.global_batch_size) == ("cosine", 15_000, 256)
     assert ft.optimizer.frozen and ft.init.checkpoint_path
-    assert parse(["--config", str(ROOT / "configs/ablation_head_cross_attention.py")]).model.head.cross_attention_layers == (7, 15, 23)
+    head = parse(["--config", str(ROOT / "configs/ablation_head_cross_attention.py")]).model.head
+    assert head.cross_attention_layers == (7, 15, 23)
     assert parse(["--config", str(ROOT / "configs/bridge_vanilla.py")]).model.variant == "vanilla"
 
 
@@ -150,13 +153,15 @@ def test_build_rejects_a_batch_the_mesh_cannot_split(tmp_root, store_dir):
     import _tiny
     from anchorvla_jax.training import setup
 
-    config = _tiny.tiny_config(str(tmp_root / "mesh"), store_dir, **{"train.global_batch_size": 6, "mesh.data": 1, "mesh.fsdp": -1,
+    config = _tiny.tiny_config(str(tmp_root / "mesh"), store_dir, **{"train.global_batch_size": 6, "mesh.data": 1,
+                                                                      "mesh.fsdp": -1,
                                                                       "train.grad_accum_steps": 2})
     setup.build(config)  # 1 device: 6 = 2 x 3 splits
     import jax
 
     with pytest.raises(ValueError, match="does not match"):
-        setup.build(_tiny.tiny_config(str(tmp_root / "mesh2"), store_dir, **{"mesh.data": 2, "mesh.fsdp": jax.device_count()}))
+        setup.build(_tiny.tiny_config(str(tmp_root / "mesh2"), store_dir,
+                                      **{"mesh.data": 2, "mesh.fsdp": jax.device_count()}))
 
 
 def _leaf_keys(c, prefix=""):
@@ -181,3 +186,29 @@ def test_train_keys_lists_every_key_with_its_meaning():
     assert sorted(listed) == keys
     assert listed["model.image_size"] == ["int", "56"]  # the file's value, not the default (224)
     assert meanings["train.nan_policy"] in "\n".join(listing)
+
+
+def test_the_train_and_optimizer_keys_are_their_dataclasses_fields():
+    """One declaration per key (issue 22): `train.*` and `optimizer.*` are made from LoopConfig's and
+    OptimizerConfig's fields, and the typed configs are read back from the keys, an override included."""
+    import dataclasses
+
+    from anchorvla_jax.training.loop import LoopConfig
+    from anchorvla_jax.training.optimizer import OptimizerConfig
+
+    c = config_lib.base_config()
+    loop_fields = {f.name: f.default for f in dataclasses.fields(LoopConfig)}
+    assert {k: c.train[k] for k in loop_fields} == loop_fields
+    assert set(c.train) - set(loop_fields) == {"global_batch_size", "max_truncated_fraction"}
+    optimizer_fields = {f.name: f.default for f in dataclasses.fields(OptimizerConfig) if f.name != "total_steps"}
+    assert {k: c.optimizer[k] for k in optimizer_fields} == optimizer_fields
+    assert set(c.optimizer) == set(optimizer_fields)
+    c = parse(["--config", str(ROOT / "configs" / "sim_tiny.py"), "--config.train.max_skipped_steps=7",
+               "--config.optimizer.grad_clip_norm=0.5", "--config.optimizer.frozen=('^vlm/',)"])
+    assert config_lib.loop_config(c).max_skipped_steps == 7
+    optimizer = config_lib.optimizer_config(c)
+    assert optimizer.grad_clip_norm == 0.5 and optimizer.frozen == ("^vlm/",)
+    assert optimizer.total_steps == c.train.total_steps == 240
+    with pytest.raises(ValueError, match="nan_policy"):
+        c.train.nan_policy = "ignore"
+        config_lib.validate(c)
