@@ -40,6 +40,7 @@ from anchorvla_jax.inference.frames import ObservationError
 from anchorvla_jax.models import layers
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models.policy_inputs import PromptBuilder
+from anchorvla_jax.placement import committed_inputs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,8 +104,10 @@ class Policy:
         if options.anchor_refresh_threshold is not None and not self.refreshable:
             raise ValueError("anchor refresh applies to the first-frame anchor (variant anchor/anchor4d, "
                              f"anchor_format first_frame); this policy is {c.variant}/{c.anchor_format}")
-        self._act = jax.jit(self._act_core)
-        self._observe = jax.jit(self._record_and_advance)
+        # Arguments committed (`placement`): the memory of `start_episodes` and the one a call returns meet the same
+        # executable (else the second call compiled the policy again).
+        self._act = committed_inputs(jax.jit(self._act_core))
+        self._observe = committed_inputs(jax.jit(self._record_and_advance))
         self._episode: dict | None = None  # the single-robot form's memory (batch of one)
 
     # -- construction -------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ import numpy as np
 from mujoco import mjx
 
 from anchorvla_jax import sim
+from anchorvla_jax.placement import committed_inputs
 from anchorvla_jax.sim import controller, scene, tasks
 
 # A contact "touches" when its normal force exceeds this (SimplerEnv: impulse > 1e-6 N s over a 2 ms
@@ -378,8 +379,10 @@ class MjxBridgeEnv(BridgeEnv):
         if mode not in ("vmap", "map"):
             raise ValueError(f"batch_mode must be 'auto', 'vmap' or 'map', got {config.batch_mode!r}")
         self.batch_mode = mode
-        self.reset = jax.jit(self._reset_batch)
-        self.step = jax.jit(self._step_batch)
+        # Called on concrete values, the arguments are committed (`placement`), so that a state from `reset`,
+        # `from_state` or `step`, with a policy's actions or host ones, meets one compile of each.
+        self.reset = committed_inputs(jax.jit(self._reset_batch))
+        self.step = committed_inputs(jax.jit(self._step_batch))
 
     # -- batching -------------------------------------------------------------------------------------
     def _batched(self, fn):

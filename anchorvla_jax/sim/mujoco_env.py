@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from anchorvla_jax.placement import committed_inputs
 from anchorvla_jax.sim import env as env_lib
 
 # Contact rows kept per env to start with (the source touching two finger pads, the table and its target:
@@ -204,11 +205,14 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
         self.contact_rows = INITIAL_CONTACT_ROWS
         self._source_geom = np.asarray(self.index.source_geom)
         # Run once per batch of episodes: compiled with fewer optimizations, in half the time.
-        self._reset_values_batch = jax.jit(self._reset_values_batch_impl, compiler_options=FAST_COMPILE)
-        self._control_batch = jax.jit(jax.vmap(self._control))
-        self._update_batch = jax.jit(self._update_batch_impl)
+        # Arguments committed (`placement`): host arrays, this env's outputs and a policy's actions alike, so that
+        # each of these compiles once.
+        self._reset_values_batch = committed_inputs(jax.jit(self._reset_values_batch_impl,
+                                                            compiler_options=FAST_COMPILE))
+        self._control_batch = committed_inputs(jax.jit(jax.vmap(self._control)))
+        self._update_batch = committed_inputs(jax.jit(self._update_batch_impl))
         # Its own jitted call, shared by reset and step: the renderer is the largest program and compiles once.
-        self._images = jax.jit(self._images_impl)
+        self._images = committed_inputs(jax.jit(self._images_impl))
 
     # -- the jitted parts -------------------------------------------------------------------------------
     def _reset_values_batch_impl(self, rng, episode_ids, task_ids):

@@ -1,5 +1,5 @@
 """The MJX backend still compiles and steps a batch, and agrees with MuJoCo's C engine, which every other simulator test
-uses. One MJX compile (the step at batch SMALL_BATCH): the episodes are the C engine's resets, continued on MJX
+uses. One MJX compile (the step at batch SMALL_BATCH, checked): the episodes are the C engine's resets, continued on MJX
 (`MjxBridgeEnv.from_state`), so MJX's reset is not compiled here (`benchmarks/expert_canonical.py --backends
 mujoco,mjx` runs both backends' own resets and the 96 canonical expert episodes)."""
 
@@ -37,6 +37,7 @@ def test_mjx_continues_the_c_engines_episodes_alike(physics_env, mjx_env):
     np.testing.assert_allclose(np.asarray(on_c.obs["state"]), np.asarray(on_mjx.obs["state"]),
                                atol=FREE_SPACE_TOLERANCE)
     assert np.asarray(on_mjx.info["step"]).tolist() == [len(actions)] * SMALL_BATCH
+    assert mjx_env.step.__wrapped__._cache_size() == 1  # `from_state`'s state and `step`'s own: one MJX compile
     # Contacts: objects placed on and beside their targets settle to the same successes on both (MJX's contact
     # rows against the C engine's contact list, through the one success rule).
     state, poses = hand_placed_on_targets(c_env)
