@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from anchorvla_jax.evaluation.latency import LatencyMixin
+from anchorvla_jax.placement import committed_inputs
 from anchorvla_jax.sim import expert as expert_lib
 
 
@@ -18,7 +19,8 @@ class ExpertPolicy(LatencyMixin):
     def __init__(self, env, noise_scale: float = 0.0):
         self.env = env
         self.noise_scale = noise_scale
-        self._act = jax.jit(lambda env_state, memory: self._core(env_state, memory))
+        # Arguments committed (`placement`): the initial memory and the one a call returns share one compile.
+        self._act = committed_inputs(jax.jit(lambda env_state, memory: self._core(env_state, memory)))
         self._init_latency()
 
     def _core(self, env_state, memory):
@@ -48,7 +50,7 @@ class RandomPolicy(LatencyMixin):
 
     def __init__(self, max_translation: float = 0.02, max_rotation: float = 0.1):
         self.max_translation, self.max_rotation = max_translation, max_rotation
-        self._act = jax.jit(self._core)
+        self._act = committed_inputs(jax.jit(self._core))
         self._init_latency()
 
     def _core(self, memory):
