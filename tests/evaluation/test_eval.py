@@ -78,6 +78,9 @@ def test_checkpoint_evaluates_end_to_end_and_json_equals_table(eval_env, tiny_ch
     retry_row = next(line for line in text.splitlines() if line.startswith("tiny ") and "%" not in line)
     assert retry_row.split()[1] == f"{retries['overall']:.2f}"
     assert np.isclose(retries["overall"], np.mean([e["retries"] for e in written["episodes"]]))
+    # The expert, random and model policies' steps all met one executable of each of the env's jitted parts.
+    for jitted in (eval_env._control_batch, eval_env._update_batch, eval_env._images):
+        assert jitted.__wrapped__._cache_size() == 1
     assert summary["latency"]["mean_s"] > 0 and "policy latency" in text
     gifs = sorted(video_dir.glob("*.gif"))
     sheets = sorted(video_dir.glob("*_contact_sheet.png"))

@@ -56,6 +56,7 @@ def test_same_actions_for_one_env_or_96(runtime):
     mem1 = runtime.initial_memory(task_one, keys_many[:1])
     mem96 = runtime.initial_memory(task_many, keys_many)
     first_images = None
+    compiled = runtime.policy._act.__wrapped__._cache_size()
     for call in range(2):
         obs96 = _observation(96, seed=10 + call)
         obs1 = {k: v[:1] for k, v in obs96.items()}
@@ -71,6 +72,8 @@ def test_same_actions_for_one_env_or_96(runtime):
     # Without refresh the anchor stays the first frame.
     np.testing.assert_array_equal(np.asarray(mem96["anchor"][:, 0]), first_images)
     np.testing.assert_array_equal(np.asarray(mem1["anchor"][0]), np.asarray(mem96["anchor"][0]))
+    # One compile per batch size: the second call's memory (a call's output) meets the first call's executable.
+    assert runtime.policy._act.__wrapped__._cache_size() - compiled <= 2
 
 
 def test_the_policy_object_gives_the_simulator_runtime_chunks(runtime, tiny_checkpoint):
