@@ -7,8 +7,9 @@ ones. A loop that feeds one call's outputs, or a policy's actions, back into ano
 second, otherwise identical compile at its second step (measured in eval.py on the C engine: the renderer compiled 4
 times, the controller and the bookkeeping 3 times, the policy twice; MJX's step twice after
 `MjxBridgeEnv.from_state`). `committed_inputs(jax.jit(f))` commits every uncommitted array argument (numpy or
-jax) to the default device before the call; committed arrays (sharded ones included) and tracers (the call traced
-inside other jitted code) pass unchanged.
+jax) to the device of the call's committed arguments (the default device when there are none) before the call.
+Committed arrays and tracers (the call traced inside other jitted code) pass unchanged, and so does everything
+when a committed argument spans several devices (a sharded batch: jit places the rest).
 """
 
 from __future__ import annotations
@@ -19,19 +20,35 @@ import jax
 import numpy as np
 
 
+def _is_array(x) -> bool:
+    return isinstance(x, (jax.Array, np.ndarray, np.generic))
+
+
+def _target_device(leaves):
+    """The one device of the committed arrays among `leaves` (the default device if none is committed); None when a
+    leaf is a tracer or a committed array spans several devices."""
+    for x in leaves:
+        if isinstance(x, jax.core.Tracer):
+            return None
+        if isinstance(x, jax.Array) and x.committed:
+            devices = x.sharding.device_set
+            return next(iter(devices)) if len(devices) == 1 else None
+    default = jax.config.jax_default_device
+    return default if isinstance(default, jax.Device) else jax.devices()[0]
+
+
 def commit(tree, device=None):
-    """`tree` with its uncommitted arrays (numpy arrays and uncommitted jax arrays) placed on `device` (default:
-    the first device); committed arrays, tracers and other leaves unchanged."""
-    device = jax.devices()[0] if device is None else device
+    """`tree` with its uncommitted arrays (numpy arrays and uncommitted jax arrays) placed on `device` (default: as
+    the module doc says); committed arrays, tracers and other leaves unchanged."""
+    if device is None:
+        device = _target_device(jax.tree.leaves(tree))
+        if device is None:
+            return tree
 
     def one(x):
-        if isinstance(x, jax.core.Tracer):
+        if isinstance(x, jax.core.Tracer) or not _is_array(x) or (isinstance(x, jax.Array) and x.committed):
             return x
-        if isinstance(x, jax.Array):
-            return x if x.committed else jax.device_put(x, device)
-        if isinstance(x, (np.ndarray, np.generic)):
-            return jax.device_put(x, device)
-        return x
+        return jax.device_put(x, device)
 
     return jax.tree.map(one, tree)
 
