@@ -16,7 +16,6 @@ The MJX part dominates: about 2 minutes of compiling and 0.1 s per env-step on t
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -24,6 +23,7 @@ import time
 import jax
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks
 
@@ -54,7 +54,7 @@ def gaps(a: np.ndarray, b: np.ndarray) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser()
+    parser = ArgumentParser()
     parser.add_argument("--free-envs", type=int, default=24)
     parser.add_argument("--free-steps", type=int, default=20)
     parser.add_argument("--replay-per-task", type=int, default=6)

@@ -27,6 +27,7 @@ import time
 import jax
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.evaluation import cli
 from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
 from anchorvla_jax.inference.checkpoints import PolicyBundle
@@ -35,7 +36,6 @@ from anchorvla_jax.models import policy as P
 from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
-from anchorvla_jax.arguments import ArgumentParser
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 

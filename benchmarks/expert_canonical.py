@@ -12,7 +12,6 @@ well under a minute on two CPU cores, MJX about 15 minutes there.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -20,6 +19,7 @@ import time
 import jax
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax import sim
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks
@@ -46,7 +46,7 @@ def run_backend(backend: str, episode_ids: np.ndarray, task_ids: np.ndarray) -> 
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser()
+    parser = ArgumentParser()
     parser.add_argument("--backends", default="auto",
                         help=f"comma-separated, each 'auto' or one of {sim.BACKENDS} (auto: the C engine on a CPU "
                              "host)")

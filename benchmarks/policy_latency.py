@@ -26,6 +26,7 @@ import time
 import jax
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.models import diffusion
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models import random_params
@@ -36,7 +37,6 @@ from anchorvla_jax.training.metrics import xla_cost
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import trace_summary  # noqa: E402  (benchmarks/, beside this script)
 
-from anchorvla_jax.arguments import ArgumentParser
 
 
 INFERENCE_OPTIONS = config_lib.INFERENCE_LAYOUTS + ("unroll",)  # and the DDIM loop unrolled

@@ -32,11 +32,11 @@ import numpy as np
 import torch
 import transformers
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.models import qwen2_5_vl as q
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.weights import qwen2_5_vl as qw
-from anchorvla_jax.arguments import ArgumentParser
 
 
 def median_ms(fn, warmup=3, iters=20):

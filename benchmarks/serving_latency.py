@@ -30,12 +30,12 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from anchorvla_jax.arguments import ArgumentParser  # noqa: E402
 from anchorvla_jax.inference.checkpoints import random_bundle  # noqa: E402
 from anchorvla_jax.inference.policy import Policy, PolicyOptions  # noqa: E402
 from anchorvla_jax.serving.client import PolicyClient  # noqa: E402
 from anchorvla_jax.serving.server import PolicyServer  # noqa: E402
 from anchorvla_jax.training import config as config_lib  # noqa: E402
-from anchorvla_jax.arguments import ArgumentParser  # noqa: E402
 
 INPUTS = {
     # name: (config file, camera frame (height, width), actions run per call)

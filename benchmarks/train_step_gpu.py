@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.models import policy as P
 from anchorvla_jax.models import random_params
 from anchorvla_jax.training import config as config_lib
@@ -52,7 +53,6 @@ from anchorvla_jax.training.train_step import guarded_update
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import trace_summary  # noqa: E402  (benchmarks/, beside this script)
 
-from anchorvla_jax.arguments import ArgumentParser
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bridge_anchor4d.py")
 GIB = 1024**3

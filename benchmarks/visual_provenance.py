@@ -15,8 +15,8 @@ import pathlib
 import numpy as np
 from PIL import Image
 
-from anchorvla_jax.sim import visual
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.sim import visual
 
 
 def _mean_texel(path, opaque_only=False):

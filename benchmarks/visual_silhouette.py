@@ -23,8 +23,8 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from anchorvla_jax.sim import scene, visual  # noqa: E402
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.sim import scene, visual  # noqa: E402
 
 # wx250s.urdf <visual> of each link, by our body name: (mesh, rpy, xyz); mesh scale 0.001.
 URDF_VISUALS = {

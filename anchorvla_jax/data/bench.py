@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from anchorvla_jax.data import convert, pipeline, rlds_writer
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.data import convert, pipeline, rlds_writer
 
 
 def synthetic_frames(num_frames: int, rng: np.random.Generator, size: int = 256) -> np.ndarray:

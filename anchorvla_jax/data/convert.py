@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.data import rlds
 from anchorvla_jax.data import stats as stats_lib
 from anchorvla_jax.data.standardize import StandardizeConfig, standardize_episode
 from anchorvla_jax.data.store import (LOWDIM_ARRAYS, STORE_FORMAT, STORE_FORMAT_VERSION, STORE_MANIFEST,
                                       pack_frame_record)
-from anchorvla_jax.arguments import ArgumentParser
 
 logger = logging.getLogger(__name__)
 STATS_SPLIT = "train"

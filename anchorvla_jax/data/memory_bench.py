@@ -16,8 +16,8 @@ import os
 import sys
 import time
 
-from anchorvla_jax.data import pipeline
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.data import pipeline
 
 
 def _rss_bytes(pid: int) -> int:

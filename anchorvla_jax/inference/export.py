@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.inference.checkpoints import PolicyBundle, load_training_checkpoint
 from anchorvla_jax.logs import quiet_library_logs
 from anchorvla_jax.models import policy as P
@@ -29,7 +30,6 @@ from anchorvla_jax.models.qwen2_5_vl.prompt import ByteTokenizer, HFTokenizer
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 from anchorvla_jax.training.checkpoint import fingerprint, param_name
-from anchorvla_jax.arguments import ArgumentParser
 
 FORMAT = "anchorvla_jax.policy"
 FORMAT_VERSION = 1

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax import sim
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import render, scene, tasks
@@ -79,7 +80,7 @@ def measure(env, batch_size: int, steps: int, repeats: int):
 
 def main(argv=None):
     on_cpu = jax.default_backend() == "cpu"
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch-sizes", default="1,8" if on_cpu else "64,256,1024")
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--steps", type=int, default=5 if on_cpu else 20)

@@ -16,9 +16,9 @@ import jax
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks, visual
-from anchorvla_jax.arguments import ArgumentParser
 
 LABEL_HEIGHT = 16
 JPEG_QUALITY = 80

@@ -23,8 +23,8 @@ import sys
 import threading
 import time
 
-from anchorvla_jax.training import distributed
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.training import distributed
 
 
 def free_port() -> int:
