@@ -14,6 +14,7 @@ the writer every RLDS dataset of the project goes through, so the schema is defi
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 from typing import Sequence
 
@@ -28,6 +29,9 @@ DATASET_NAME = "bridge_sim"
 # Steps kept after the expert has let go and started its retreat (the demonstrations end there
 # instead of idling until the time limit).
 TAIL_STEPS_AFTER_RELEASE = 2
+# Written into the dataset's version directory by `main`: per task, the episodes attempted, dropped (expert failures,
+# layouts that coincide with canonical ones) and kept, and each kept episode's layout.
+REPORT_FILE = "collect_report.json"
 
 
 def bridge_action(env_action: np.ndarray) -> np.ndarray:
@@ -41,17 +45,35 @@ def bridge_action(env_action: np.ndarray) -> np.ndarray:
     return np.concatenate([env_action[:, :3], rpy, gripper], axis=1).astype(np.float32)
 
 
-def collect_episodes(env, task_ids: np.ndarray, rng, noise_scale: float, keep_failures: bool) -> list[dict]:
-    """Runs one batch of random-layout expert episodes; returns trimmed per-episode arrays."""
+def new_report() -> dict:
+    """What `collect_episodes` ran and dropped, per task name: attempted, failed (the expert did not succeed; dropped
+    unless failures are kept), coincident (the layout coincides with a canonical evaluation layout:
+    `tasks.coincides_with_canonical`; always dropped)."""
+    return {name: {"attempted": 0, "failed": 0, "coincident": 0} for name in tasks.TASK_NAMES}
+
+
+def collect_episodes(env, task_ids: np.ndarray, rng, noise_scale: float, keep_failures: bool,
+                     report: dict | None = None) -> list[dict]:
+    """Runs one batch of random-layout expert episodes; returns trimmed per-episode arrays (each with its
+    `layout`, [source x, y, yaw, target x, y, yaw]). Episodes on a layout that coincides with a canonical one are
+    dropped (`random_layout` avoids them; this is the check), and so are failures unless `keep_failures`;
+    `report` (from `new_report`) counts both."""
     k_roll, _ = jax.random.split(rng)
     episode_ids = -np.ones_like(task_ids)
     state, (records, actions, done_before) = expert.rollout(env, k_roll, episode_ids, task_ids, noise_scale,
                                                               record_fn=_record_with_phase)
     records, actions, done_before = jax.device_get((records, actions, done_before))
     final_success = np.asarray(jax.device_get(state.metrics["success"]))
+    layouts = np.asarray(jax.device_get(state.info["layout"]), np.float64)
+    coincident = tasks.coincides_with_canonical(np.asarray(task_ids), layouts[:, :2], layouts[:, 2], layouts[:, 3:5])
+    report = new_report() if report is None else report
     episodes = []
     for b, task in enumerate(task_ids):
-        if not (final_success[b] or keep_failures):
+        counts = report[tasks.TASK_NAMES[int(task)]]
+        counts["attempted"] += 1
+        counts["coincident"] += int(coincident[b])
+        counts["failed"] += int(not final_success[b])
+        if coincident[b] or not (final_success[b] or keep_failures):
             continue
         length = int((~done_before[:, b]).sum())
         retreat = np.where(records["phase"][:, b] == expert.RETREAT)[0]
@@ -63,6 +85,7 @@ def collect_episodes(env, task_ids: np.ndarray, rng, noise_scale: float, keep_fa
             "state": records["state"][:length, b].astype(np.float32),
             "action": bridge_action(actions[:length, b]),
             "success": bool(final_success[b]),
+            "layout": layouts[b].astype(np.float32),
         })
     return episodes
 
@@ -125,6 +148,7 @@ def main(argv=None):
                                                     image_height=args.image_size, backend=args.backend))
     wanted = {t: args.episodes for t in task_list}
     episodes: list[dict] = []
+    report = new_report()
     rng = jax.random.PRNGKey(args.seed)
     with tqdm(total=sum(wanted.values()), desc="demonstrations") as bar:
         for _ in range(args.max_batches):
@@ -135,7 +159,7 @@ def main(argv=None):
             # one compile).
             task_ids = np.array([remaining[i % len(remaining)] for i in range(args.batch_size)])
             rng, key = jax.random.split(rng)
-            for episode in collect_episodes(env, task_ids, key, args.noise, args.keep_failures):
+            for episode in collect_episodes(env, task_ids, key, args.noise, args.keep_failures, report):
                 if wanted[episode["task"]] > 0:
                     wanted[episode["task"]] -= 1
                     episodes.append(episode)
@@ -144,7 +168,16 @@ def main(argv=None):
             raise RuntimeError(f"collect: after {args.max_batches} batches still missing {wanted} episodes; "
                                "the expert fails too often with this noise (try a smaller --noise).")
     path = write_dataset(episodes, args.out)
-    print(f"wrote {len(episodes)} episodes to {path}")
+    report = {name: {**counts, "kept": sum(1 for e in episodes if tasks.TASK_NAMES[e["task"]] == name)}
+              for name, counts in report.items() if counts["attempted"]}
+    # Beside the dataset's version directory: the expert's drop counts and every kept layout.
+    (pathlib.Path(path) / REPORT_FILE).write_text(json.dumps({
+        "noise": args.noise, "seed": args.seed, "per_task": report,
+        "layouts": [{"task": tasks.TASK_NAMES[e["task"]], "layout": [float(v) for v in e["layout"]]} for e in episodes],
+    }, indent=1))
+    dropped = ", ".join(f"{n}: {c['kept']} kept of {c['attempted']} ({c['failed']} failed, {c['coincident']} on a "
+                        "canonical layout)" for n, c in report.items())
+    print(f"wrote {len(episodes)} episodes to {path}; {dropped}")
 
 
 if __name__ == "__main__":

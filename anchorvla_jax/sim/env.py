@@ -231,6 +231,8 @@ class BridgeEnv:
             "ik_ok": jnp.array(True),
             "gripper_closed_cmd": jnp.array(False),
             "source_init_pos": qpos[jnp.asarray(idx.source_qpos_adr)[task] + jnp.arange(3)],
+            # [source x, y, yaw, target x, y, yaw] of this episode (base frame): `sim.collect` checks it
+            "layout": jnp.stack([src_xy[0], src_xy[1], src_yaw, tgt_xy[0], tgt_xy[1], tgt_yaw]).astype(jnp.float32),
         }
         metrics = {
             "success": jnp.array(False),

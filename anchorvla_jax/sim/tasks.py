@@ -101,9 +101,38 @@ RANDOM_REGION_LOW = {"flat": np.array([0.21, -0.12]), "sink": np.array([0.20, -0
 RANDOM_REGION_HIGH = {"flat": np.array([0.41, 0.12]), "sink": np.array([0.28, -0.10])}
 MIN_SEPARATION = np.array([0.13, 0.13, 0.06, 0.15])
 
+# When a layout coincides with a canonical one (random layouts never do, so that demonstrations are never
+# collected on the evaluation's layouts): for the same task, the source within COINCIDE_XY_TOLERANCE of the
+# canonical source, the target within COINCIDE_XY_TOLERANCE of the canonical target, and the source's yaw
+# within COINCIDE_YAW_TOLERANCE of the canonical yaw modulo the source's symmetry (every source is a box: a
+# half turn maps it onto itself, a quarter turn too for the cube). The targets' yaw is -pi in every layout,
+# canonical or random, so it is not compared. 2 cm is twice the finest spacing of the canonical grids (the
+# eggplant's 1 cm).
+COINCIDE_XY_TOLERANCE = 0.02
+COINCIDE_YAW_TOLERANCE = float(np.deg2rad(20.0))
+SOURCE_YAW_PERIOD = np.array([np.pi, np.pi, np.pi / 2, np.pi])
+
+
+def coincides_with_canonical(task, source_xy, source_yaw, target_xy, xp=np):
+    """Whether a layout coincides with any of the task's 24 canonical layouts (rule above). Broadcasts over
+    leading axes of `task` (...), `source_xy` (..., 2), `source_yaw` (...), `target_xy` (..., 2); `xp` is numpy
+    on the host or jax.numpy inside `random_layout`."""
+    c = canonical_layouts()
+    task = xp.asarray(task)
+    canon_src = xp.asarray(c["source_xy"])[task]  # (..., 24, 2)
+    canon_tgt = xp.asarray(c["target_xy"])[task]
+    canon_yaw = xp.asarray(c["source_yaw"])[task]  # (..., 24)
+    period = xp.asarray(SOURCE_YAW_PERIOD)[task][..., None]
+    near_src = xp.linalg.norm(xp.asarray(source_xy)[..., None, :] - canon_src, axis=-1) < COINCIDE_XY_TOLERANCE
+    near_tgt = xp.linalg.norm(xp.asarray(target_xy)[..., None, :] - canon_tgt, axis=-1) < COINCIDE_XY_TOLERANCE
+    yaw_diff = xp.mod(xp.asarray(source_yaw)[..., None] - canon_yaw, period)
+    near_yaw = xp.minimum(yaw_diff, period - yaw_diff) < COINCIDE_YAW_TOLERANCE
+    return xp.any(near_src & near_tgt & near_yaw, axis=-1)
+
 
 def random_layout(rng, task):
-    """A random (source_xy, source_yaw, target_xy, target_yaw) for one env (jittable; task traced).
+    """A random (source_xy, source_yaw, target_xy, target_yaw) for one env (jittable; task traced), never one that
+    coincides with a canonical layout (`coincides_with_canonical`).
 
     The eggplant's basket stays at its canonical place (it sits in the sink); its source moves.
     """
@@ -113,15 +142,18 @@ def random_layout(rng, task):
     high = jnp.where(is_sink, jnp.asarray(RANDOM_REGION_HIGH["sink"]), jnp.asarray(RANDOM_REGION_HIGH["flat"]))
     flat_low, flat_high = jnp.asarray(RANDOM_REGION_LOW["flat"]), jnp.asarray(RANDOM_REGION_HIGH["flat"])
     # Rejection sampling with a fixed number of candidates keeps shapes static.
-    candidates = 16
+    candidates = 64
     src = jax.random.uniform(k_src, (candidates, 2), minval=low, maxval=high)
     tgt = jax.random.uniform(k_tgt, (candidates, 2), minval=flat_low, maxval=flat_high)
     basket = jnp.asarray(canonical_layouts()["target_xy"][EGGPLANT, 0])
     tgt = jnp.where(is_sink, basket[None, :], tgt)
+    yaw = jax.random.uniform(k_yaw, (candidates,), minval=-np.pi, maxval=np.pi)
     ok = jnp.linalg.norm(src - tgt, axis=-1) >= jnp.asarray(MIN_SEPARATION)[task]
+    ok = ok & ~coincides_with_canonical(jnp.full((candidates,), task), src, yaw, tgt, xp=jnp)
+    # If no candidate qualifies (rare: under 1e-4 per draw) the first is taken; `sim.collect` checks every
+    # layout it keeps again on the host and drops one that coincides.
     first = jnp.argmax(ok)
-    yaw = jax.random.uniform(k_yaw, (), minval=-np.pi, maxval=np.pi)
-    return src[first], yaw, tgt[first], jnp.asarray(-np.pi)
+    return src[first], yaw[first], tgt[first], jnp.asarray(-np.pi)
 
 
 def success_flags(task, source_pos, target_pos, touches_other):
