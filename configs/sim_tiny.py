@@ -29,12 +29,20 @@ def get_config():
     m.spatial_encoder.update(dim=32, depth=4, num_heads=2, intermediate_layers=(1, 2), scan=False, remat="none")
     m.fusion.update(hidden_dim=64, combine_out_dim=64)
     m.head.update(size="Ti", depth=2, width=64, num_heads=2)
+    # The head predicts the clean chunk (x0) instead of the noise: with 10 diffusion steps an epsilon loss is nearly
+    # met from the noisy input alone at the high-noise steps, where sampling starts, so the conditioning trained
+    # slowly (issue 19's overfit check: gripper agreement 0.65 -> 0.76 on the training frames, at equal steps).
+    m.diffusion.prediction_type = "sample"
 
     c.data.datasets = []
-    c.data.sim_demos.update(enabled=True, out_dir="runs/sim_tiny/sim_demos", tasks="all", episodes_per_task=2, image_size=64)
+    # Random layouts, never the canonical evaluation ones (sim.tasks.coincides_with_canonical); the commanded actions
+    # as labels (sim_demos.action_labels, the base default).
+    c.data.sim_demos.update(enabled=True, out_dir="runs/sim_tiny/sim_demos", tasks="all", episodes_per_task=8, image_size=64)
     c.data.num_threads = 2
 
     c.optimizer.update(learning_rate=1e-3, schedule="cosine", warmup_fraction=0.05, weight_decay=0.0)
 
-    c.train.update(workdir="runs/sim_tiny", total_steps=240, global_batch_size=8, log_every=10, checkpoint_every=80, seed=0)
+    c.train.update(workdir="runs/sim_tiny", total_steps=2000, global_batch_size=16, log_every=10, checkpoint_every=500, seed=0)
+    # The run ends with the final checkpoint closed-loop on all 24 canonical episodes of each task (seed 0).
+    c.train.update(eval_episodes=24, eval_seeds="0", eval_execute_steps=1)
     return c

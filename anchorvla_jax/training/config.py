@@ -29,6 +29,20 @@ from anchorvla_jax.models.spatial_encoder import SpatialEncoderConfig
 from anchorvla_jax.training.optimizer import OptimizerConfig
 
 
+SIM_ACTION_LABELS = ("commanded", "relabelled")
+
+
+def sim_demos_standardize(c: ml_collections.ConfigDict):
+    """The `data.standardize.StandardizeConfig` the simulated demonstrations are converted with: "commanded" keeps
+    every step's recorded action (the expert's command: no relabelling from states and no dropped first or last
+    step, whose actions are real commands here); "relabelled" is BridgeData's (OpenVLA bridge_orig) handling."""
+    from anchorvla_jax.data.standardize import StandardizeConfig
+
+    if c.data.sim_demos.get("action_labels", "relabelled") == "commanded":
+        return StandardizeConfig(relabel_actions_from_state=False, drop_first_step=False, drop_last_step=False)
+    return StandardizeConfig()
+
+
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
 
@@ -99,8 +113,11 @@ def base_config() -> ml_collections.ConfigDict:
     # Simulated demonstrations made on the fly (the embedded default): collected with the scripted
     # expert into `out_dir` if absent, converted to a frame store, and added to the mixture. backend: the
     # simulator's physics, "auto" (MuJoCo's C engine on a CPU host, else MJX), "mujoco" or "mjx" (sim.env).
+    # action_labels: "commanded" trains on the actions the expert sent the env (what the env executes again at
+    # evaluation); "relabelled" on BridgeData's s[t+1] - s[t] of the achieved states, which in the simulator are
+    # 70-90% of the commands, a step late, and carry the controller's rotation jitter (issue 19's open-loop check).
     d.sim_demos = ml_collections.ConfigDict(dict(enabled=False, out_dir="", tasks="all", episodes_per_task=4,
-                                                 image_size=0, weight=1.0, backend="auto"))
+                                                 image_size=0, weight=1.0, backend="auto", action_labels="commanded"))
 
     c.optimizer = o = ml_collections.ConfigDict()
     o.learning_rate = 2e-5
@@ -128,6 +145,13 @@ def base_config() -> ml_collections.ConfigDict:
     t.seed = 0
     t.progress_bar = True
     t.tensorboard = True
+    # Closed-loop evaluation of the final checkpoint in the simulator when the run finishes (training.run):
+    # canonical episodes 0..eval_episodes-1 of every task (0: off) x eval_seeds (comma-separated), executing
+    # eval_execute_steps actions per policy call; the table is printed and summary.json gets "evaluation".
+    t.eval_episodes = 0
+    t.eval_seeds = "0"
+    t.eval_execute_steps = 1
+    t.eval_batch_size = 0  # envs per batch (0: all in one)
 
     c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, tensor=1))
     return c
@@ -258,6 +282,9 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
         raise ValueError("model.anchor_format is meaningless for the vanilla variant (it sees no anchor)")
     if not c.data.sim_demos.enabled and not any(ds["store_dir"] for ds in c.data.datasets):
         raise ValueError("data.datasets names no frame store (store_dir) and data.sim_demos is off: nothing to train on")
+    if c.data.sim_demos.action_labels not in SIM_ACTION_LABELS:
+        raise ValueError(f"data.sim_demos.action_labels must be one of {SIM_ACTION_LABELS}, "
+                         f"got {c.data.sim_demos.action_labels!r}")
     if c.data.sim_demos.backend not in ("auto",) + sim.BACKENDS:
         raise ValueError(f"data.sim_demos.backend must be one of {('auto',) + sim.BACKENDS}, "
                          f"got {c.data.sim_demos.backend!r}")

@@ -55,3 +55,27 @@ def test_changed_demonstrations_rebuild_the_store_and_a_moved_run_directory_reus
     moved = run.prepare_sim_demos(_config(tmp_path / "moved"))
     assert moved["store_dir"] == str(tmp_path / "moved" / "sim_demos" / "store")
     assert store_identity(moved["store_dir"]) == identity  # the same store: a checkpoint's data position fits it
+
+
+def test_simulated_demonstrations_train_on_the_commanded_actions_and_a_label_change_rebuilds_the_store(tmp_path, caplog):
+    """Issue 19: the simulator executes the recorded commands, so those are the labels (every step, the first and
+    last included); BridgeData's relabelling from achieved states (70-90% of the commands, a step late) is opt-in,
+    and switching between the two rebuilds the cached store instead of failing."""
+    workdir = tmp_path / "run"
+    _collected(workdir, 2, seed=3)
+    episodes = [e for e in rlds.RldsDataset(next((workdir / "sim_demos" / "rlds").glob("*/*")))
+                .iter_episodes("train", ["image_0"])]
+    recorded = np.concatenate([np.asarray(e["steps"]["action"], np.float32) for e in episodes])
+    store = FrameStore(run.prepare_sim_demos(_config(workdir))["store_dir"])
+    np.testing.assert_allclose(store.arrays["action"][:, :6], recorded[:, :6], atol=1e-6)  # (the gripper: binarised)
+    assert store.arrays["action_valid"].all() and store.arrays["is_sample"].all()
+
+    c = config_lib.base_config()
+    c.data.sim_demos.update(enabled=True, episodes_per_task=1, action_labels="relabelled")
+    c.train.update(workdir=str(workdir), progress_bar=False)
+    with caplog.at_level(logging.WARNING, logger="anchorvla_jax"):
+        store = FrameStore(run.prepare_sim_demos(c)["store_dir"])
+    assert any("other options" in r.getMessage() for r in caplog.records)
+    first = np.asarray(episodes[0]["steps"]["observation"]["state"], np.float64)
+    np.testing.assert_allclose(store.arrays["action"][0, :6], first[1, :6] - first[0, :6], atol=1e-6)
+    assert not store.arrays["is_sample"][0]
