@@ -2,16 +2,17 @@
 
 Command:   python train.py --config configs/sim_tiny.py
 Hardware:  two CPU cores are enough (no GPU, no downloads).
-Run time:  under 10 minutes on two cores from a clean clone: collecting 2 scripted-expert episodes per
-           task in the simulated WidowX scene (MuJoCo's C engine on a CPU host; cached in
-           runs/sim_tiny/sim_demos after the first run), converting them to a frame store, compiling, and 240
-           training steps at batch 8.
-Outcome:   checkpoints in runs/sim_tiny/checkpoints (every 80 steps), metrics in runs/sim_tiny/metrics.jsonl
-           and TensorBoard files; the final diffusion loss is at most half the initial one (about 1.0 ->
-           0.2-0.3). The model is far too small and briefly trained to solve the tasks: this run shows that
-           every part works end to end (expert, RLDS writer, conversion, grain pipeline, policy, sharded
-           train step, orbax). `python eval.py --config configs/sim_tiny.py --checkpoint runs/sim_tiny`
-           evaluates it. Re-running the command resumes from the latest checkpoint.
+Run time:  about 6 minutes on two shared cores from a clean clone (338 s measured 2026-12-24, load 3.5-4.7):
+           collecting 8 scripted-expert episodes per task on random layouts that never coincide with the canonical
+           evaluation layouts (MuJoCo's C engine on a CPU host, ~30 s; cached in runs/sim_tiny/sim_demos), converting
+           them to a frame store, compiling, 2000 training steps at batch 16 (~15 steps/s), then the final checkpoint
+           closed-loop on all 24 canonical episodes of each task, seed 0 (96 episodes, ~80 s).
+Outcome:   checkpoints in runs/sim_tiny/checkpoints (every 500 steps), metrics in runs/sim_tiny/metrics.jsonl and
+           TensorBoard files, the success table printed at the end and written (per-task successes and n, Wilson
+           95% intervals) into runs/sim_tiny/summary.json ("evaluation"), every episode in eval_results.json. The
+           x0 loss falls about 0.8 -> 0.08. Measured success: 0/96 (0 grasps): the tiny model does not yet fit the
+           demonstrations well enough to descend onto an object (docs/results.md has the ladder: open-loop errors,
+           overfit runs). Re-running the command resumes from the latest checkpoint and evaluates again.
 """
 
 from anchorvla_jax.training.config import base_config
