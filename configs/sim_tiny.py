@@ -2,17 +2,17 @@
 
 Command:   python train.py --config configs/sim_tiny.py
 Hardware:  two CPU cores are enough (no GPU, no downloads).
-Run time:  about 6 minutes on two shared cores from a clean clone (338 s measured 2026-12-24, load 3.5-4.7):
+Run time:  about 5-7 minutes on two shared cores from a clean clone (291 s measured 2026-12-24, load 2.0-2.6):
            collecting 8 scripted-expert episodes per task on random layouts that never coincide with the canonical
            evaluation layouts (MuJoCo's C engine on a CPU host, ~30 s; cached in runs/sim_tiny/sim_demos), converting
-           them to a frame store, compiling, 2000 training steps at batch 16 (~15 steps/s), then the final checkpoint
-           closed-loop on all 24 canonical episodes of each task, seed 0 (96 episodes, ~80 s).
-Outcome:   checkpoints in runs/sim_tiny/checkpoints (every 500 steps), metrics in runs/sim_tiny/metrics.jsonl and
+           them to a frame store, compiling, 4000 training steps at batch 16 (~16 steps/s), then the final checkpoint
+           closed-loop on all 24 canonical episodes of each task, seed 0 (96 episodes, 35-80 s).
+Outcome:   checkpoints in runs/sim_tiny/checkpoints (every 1000 steps), metrics in runs/sim_tiny/metrics.jsonl and
            TensorBoard files, the success table printed at the end and written (per-task successes and n, Wilson
            95% intervals) into runs/sim_tiny/summary.json ("evaluation"), every episode in eval_results.json. The
-           x0 loss falls about 0.8 -> 0.08. Measured success: 0/96 (0 grasps): the tiny model does not yet fit the
-           demonstrations well enough to descend onto an object (docs/results.md has the ladder: open-loop errors,
-           overfit runs). Re-running the command resumes from the latest checkpoint and evaluates again.
+           x0 loss falls about 0.8 -> 0.06-0.1. Measured success: 0/96 (1 grasp): the tiny model does not fit 32
+           noisy demonstrations of random layouts in these steps, let alone generalise to the canonical ones (an
+           overfit on one layout does solve it: docs/results.md has the ladder, open-loop errors and overfit runs). Re-running the command resumes from the latest checkpoint and evaluates again.
 """
 
 from anchorvla_jax.training.config import base_config
@@ -43,7 +43,7 @@ def get_config():
 
     c.optimizer.update(learning_rate=1e-3, schedule="cosine", warmup_fraction=0.05, weight_decay=0.0)
 
-    c.train.update(workdir="runs/sim_tiny", total_steps=2000, global_batch_size=16, log_every=10, checkpoint_every=500, seed=0)
+    c.train.update(workdir="runs/sim_tiny", total_steps=4000, global_batch_size=16, log_every=10, checkpoint_every=1000, seed=0)
     # The run ends with the final checkpoint closed-loop on all 24 canonical episodes of each task (seed 0).
     c.train.update(eval_episodes=24, eval_seeds="0", eval_execute_steps=1)
     return c
