@@ -12,7 +12,8 @@ Outcome:   checkpoints in runs/sim_tiny/checkpoints (every 1000 steps), metrics 
            95% intervals) into runs/sim_tiny/summary.json ("evaluation"), every episode in eval_results.json. The
            x0 loss falls about 0.8 -> 0.06-0.1. Measured success: 0/96 (1 grasp): the tiny model does not fit 32
            noisy demonstrations of random layouts in these steps, let alone generalise to the canonical ones (an
-           overfit on one layout does solve it: docs/results.md has the ladder, open-loop errors and overfit runs). Re-running the command resumes from the latest checkpoint and evaluates again.
+           overfit on one layout does solve it: docs/results.md has the ladder, open-loop errors and overfit runs).
+           Re-running the command resumes from the latest checkpoint and evaluates again.
 """
 
 from anchorvla_jax.training.config import base_config

@@ -117,7 +117,8 @@ def base_config() -> ml_collections.ConfigDict:
     # evaluation); "relabelled" on BridgeData's s[t+1] - s[t] of the achieved states, which in the simulator are
     # 70-90% of the commands, a step late, and carry the controller's rotation jitter (issue 19's open-loop check).
     d.sim_demos = ml_collections.ConfigDict(dict(enabled=False, out_dir="", tasks="all", episodes_per_task=4,
-                                                 image_size=0, weight=1.0, backend="auto", action_labels="commanded"))
+                                                 image_size=0, weight=1.0, backend="auto", action_labels="commanded",
+                                                 noise=0.5))  # the expert's noise scale (sim.collect --noise)
 
     c.optimizer = o = ml_collections.ConfigDict()
     o.learning_rate = 2e-5

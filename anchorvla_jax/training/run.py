@@ -34,6 +34,8 @@ def prepare_sim_demos(c: ml_collections.ConfigDict) -> dict:
     if jax.process_index() == 0:
         settings = {"tasks": s.tasks, "episodes_per_task": int(s.episodes_per_task), "image_size": int(s.image_size),
                     "seed": int(c.data.seed)}
+        if float(s.noise) != 0.5:  # (0.5, the collector's default, keeps the settings of earlier caches)
+            settings["noise"] = float(s.noise)
         options = convert_lib.ConvertOptions(standardize=config_lib.sim_demos_standardize(c))
         settings_path = root / "collect_settings.json"
         version_dirs = sorted(rlds_dir.glob("*/*/dataset_info.json"))
@@ -46,7 +48,7 @@ def prepare_sim_demos(c: ml_collections.ConfigDict) -> dict:
 
             log.info("collecting %d expert demonstrations per task into %s", s.episodes_per_task, rlds_dir)
             args = ["--tasks", s.tasks, "--episodes", str(s.episodes_per_task), "--out", str(rlds_dir),
-                    "--seed", str(c.data.seed), "--backend", s.backend]
+                    "--seed", str(c.data.seed), "--backend", s.backend, "--noise", str(float(s.noise))]
             if s.image_size:
                 args += ["--image-size", str(s.image_size)]
             collect.main(args)
