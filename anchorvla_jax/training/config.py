@@ -33,6 +33,20 @@ from anchorvla_jax.training.loop import LoopConfig
 from anchorvla_jax.training.optimizer import OptimizerConfig
 
 
+SIM_ACTION_LABELS = ("commanded", "relabelled")
+
+
+def sim_demos_standardize(c: ml_collections.ConfigDict):
+    """The `data.standardize.StandardizeConfig` the simulated demonstrations are converted with: "commanded" keeps
+    every step's recorded action (the expert's command: no relabelling from states and no dropped first or last
+    step, whose actions are real commands here); "relabelled" is BridgeData's (OpenVLA bridge_orig) handling."""
+    from anchorvla_jax.data.standardize import StandardizeConfig
+
+    if c.data.sim_demos.get("action_labels", "relabelled") == "commanded":
+        return StandardizeConfig(relabel_actions_from_state=False, drop_first_step=False, drop_last_step=False)
+    return StandardizeConfig()
+
+
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
 
@@ -139,10 +153,15 @@ def base_config() -> ml_collections.ConfigDict:
     sd.enabled = False  # collect simulated demonstrations and train on them
     sd.out_dir = ""  # where the episodes (RLDS) and their frame store go; reused when present
     sd.tasks = "all"  # all, or comma-separated task names
-    sd.episodes_per_task = 4  # successful expert episodes per task
+    sd.episodes_per_task = 4  # successful expert episodes per task (on random layouts, never the canonical ones)
     sd.image_size = 0  # camera size of the collected frames; 0: model.image_size
     sd.weight = 1.0  # sampling weight in the data mixture
     sd.backend = "auto"  # physics: auto (MuJoCo's C engine on a CPU host, else MJX), mujoco or mjx
+    # action_labels: "commanded" trains on the actions the expert sent the env (what the env executes again at
+    # evaluation); "relabelled" on BridgeData's s[t+1] - s[t] of the achieved states, which in the simulator are
+    # 70-90% of the commands, a step late, and carry the controller's rotation jitter (issue 19's open-loop check).
+    sd.action_labels = "commanded"
+    sd.noise = 0.5  # the expert's noise scale (sim.collect --noise)
 
     # The optimizer's and the loop's keys are declared by their dataclasses (defaults, meanings).
     c.optimizer = dataclass_section(OptimizerConfig, exclude=("total_steps",))
@@ -150,6 +169,13 @@ def base_config() -> ml_collections.ConfigDict:
     c.train = t = dataclass_section(LoopConfig)
     t.global_batch_size = 512  # samples per step over all devices and processes
     t.max_truncated_fraction = 0.01  # stop when more of the samples so far had their instruction cut
+    # Closed-loop evaluation of the final checkpoint in the simulator when the run finishes (training.run):
+    # canonical episodes 0..eval_episodes-1 of every task (0: off) x eval_seeds (comma-separated), executing
+    # eval_execute_steps actions per policy call; the table is printed and summary.json gets "evaluation".
+    t.eval_episodes = 0
+    t.eval_seeds = "0"  # comma-separated seeds of the train-end evaluation
+    t.eval_execute_steps = 1  # actions of each chunk run per policy call in the train-end evaluation
+    t.eval_batch_size = 0  # envs per batch (0: all in one)
 
     c.mesh = mesh = ml_collections.ConfigDict()
     mesh.data = -1  # data-parallel axis size; -1: the devices left over by the other axes
@@ -389,6 +415,9 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
     if not c.data.sim_demos.enabled and not any(ds["store_dir"] for ds in c.data.datasets):
         raise ValueError("data.datasets names no frame store (store_dir) and data.sim_demos is off: "
                          "nothing to train on")
+    if c.data.sim_demos.action_labels not in SIM_ACTION_LABELS:
+        raise ValueError(f"data.sim_demos.action_labels must be one of {SIM_ACTION_LABELS}, "
+                         f"got {c.data.sim_demos.action_labels!r}")
     if c.data.sim_demos.backend not in ("auto",) + sim.BACKENDS:
         raise ValueError(f"data.sim_demos.backend must be one of {('auto',) + sim.BACKENDS}, "
                          f"got {c.data.sim_demos.backend!r}")
