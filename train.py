@@ -33,6 +33,10 @@ def main(argv):
     from anchorvla_jax.training.run import exit_status, train  # train routes the logs: console, train.log
 
     summary = train(_CONFIG.value)
+    if _CONFIG.value.train.eval_episodes:  # the final checkpoint closed-loop (the embedded default's table)
+        from anchorvla_jax.evaluation.after_training import evaluate_run
+
+        summary = evaluate_run(_CONFIG.value, summary)
     print(json.dumps(summary, indent=2))
     return exit_status(summary)  # app.run exits with it
 

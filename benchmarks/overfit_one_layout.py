@@ -23,6 +23,8 @@ import time
 import jax
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
+
 
 def collect_one_layout(task: int, episode_id: int, demos: int, image_size: int, noise: float, seed: int):
     from anchorvla_jax.sim import collect, env as env_lib, expert
@@ -60,7 +62,7 @@ def main(argv=None):
     from anchorvla_jax.training import config as config_lib
     from anchorvla_jax.training.run import train
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="configs/sim_tiny.py")
     p.add_argument("--task", default="widowx_spoon_on_towel")
     p.add_argument("--episode", type=int, default=0, help="canonical layout id of the task")

@@ -9,6 +9,7 @@ import pathlib
 import sys
 from typing import Sequence
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax import sim
 from anchorvla_jax.sim import tasks as tasks_lib
 
@@ -22,7 +23,7 @@ on CPU hosts, MJX on accelerators: --backend).
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="experiment config file (configs/*.py); optional: the checkpoint holds its config")
     p.add_argument("--checkpoint", help="a training workdir, its checkpoints/ dir or a checkpoints/<step>/ dir")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")

@@ -28,13 +28,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.data.standardize import StandardizeConfig, standardize_episode
+from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
+from anchorvla_jax.sim import collect, tasks
+from anchorvla_jax.sim import env as env_lib
+from anchorvla_jax.training.config import sim_demos_standardize
+
 DIM_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 
 
 def expert_episodes(task_ids, image_size: int, seed: int, noise: float, backend: str = "auto") -> list[dict]:
     """Successful expert episodes on random (non-canonical) layouts, one per entry of `task_ids` (retried until
     each task has its count)."""
-    from anchorvla_jax.sim import collect, env as env_lib
 
     env = env_lib.BridgeEnv(env_lib.BridgeEnvConfig(render=True, image_width=image_size, image_height=image_size,
                                                     backend=backend))
@@ -74,7 +80,6 @@ def policy_chunks(runtime, episodes: list[dict], seed: int = 0) -> np.ndarray:
 
 def training_labels(episode: dict, standardize_config) -> tuple[np.ndarray, np.ndarray]:
     """(actions (T, 7), valid (T,)): the store's targets for the episode's frames (`data.standardize`)."""
-    from anchorvla_jax.data.standardize import standardize_episode
 
     out = standardize_episode(episode["state"], episode["action"], ["x"], standardize_config)
     return out["action"], out["action_valid"]
@@ -149,8 +154,6 @@ def format_report(report: dict) -> str:
 
 def run(checkpoint, task_ids, episodes_per_task: int, seed: int, noise: float, image_size: int | None = None,
         backend: str = "auto", episodes: list[dict] | None = None, runtime=None) -> dict:
-    from anchorvla_jax.data.standardize import StandardizeConfig
-    from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
 
     runtime = runtime or PolicyRuntime.from_checkpoint(checkpoint)
     config = runtime.experiment_config
@@ -158,7 +161,6 @@ def run(checkpoint, task_ids, episodes_per_task: int, seed: int, noise: float, i
     if episodes is None:
         episodes = expert_episodes([t for t in task_ids for _ in range(episodes_per_task)], size, seed, noise, backend)
     chunks = policy_chunks(runtime, episodes)
-    from anchorvla_jax.training.config import sim_demos_standardize
 
     # the labels the checkpoint was trained on (a config saved before sim_demos.action_labels: relabelled)
     standardize = sim_demos_standardize(config) if config.data.sim_demos.enabled else StandardizeConfig()
@@ -174,9 +176,8 @@ def run(checkpoint, task_ids, episodes_per_task: int, seed: int, noise: float, i
 
 
 def main(argv=None):
-    from anchorvla_jax.sim import tasks
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--tasks", default="all")
     p.add_argument("--episodes", type=int, default=2, help="held-out expert episodes per task")

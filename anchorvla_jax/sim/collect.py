@@ -26,6 +26,7 @@ from anchorvla_jax import sim
 from anchorvla_jax.data import rlds_writer
 from anchorvla_jax.sim import controller, expert, tasks
 from anchorvla_jax.sim import env as env_lib
+from anchorvla_jax.arguments import ArgumentParser
 
 DATASET_NAME = "bridge_sim"
 # Steps kept after the expert has let go and started its retreat (the demonstrations end there
@@ -128,7 +129,7 @@ def write_dataset(episodes: Sequence[dict], out_dir, split: str = "train", episo
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="all", help="'all' or comma-separated task names")
     parser.add_argument("--episodes", type=int, required=True, help="successful episodes per task")
     parser.add_argument("--out", required=True)

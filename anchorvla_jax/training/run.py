@@ -108,8 +108,6 @@ def _train(c: ml_collections.ConfigDict) -> dict:
         (workdir / "config.json").write_text(json.dumps(config_lib.to_jsonable(c), indent=2))
     log.info("parameters: %s; %s samples per step", train_setup.meta["parameter_counts"], c.train.global_batch_size)
     summary = loop.run(train_setup, loop_cfg)
-    if jax.process_index() == 0 and c.train.eval_episodes and summary.get("stop_signal") is None:
-        summary["evaluation"] = evaluate_final_checkpoint(c, workdir)
     if jax.process_index() == 0:
         (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
 
@@ -117,41 +115,3 @@ def _train(c: ml_collections.ConfigDict) -> dict:
         if png is not None:
             log.info("loss curve: %s", png)
     return summary
-
-
-def evaluate_final_checkpoint(c: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
-    """The run's latest checkpoint closed-loop on canonical episodes 0..train.eval_episodes-1 of every task x
-    train.eval_seeds, in the simulator the demonstrations came from (sim_demos' camera size and backend). Prints
-    the success table (Wilson 95% intervals), writes every episode to <workdir>/eval_results.json and returns the
-    per-task successes and trials (what summary.json keeps)."""
-    from anchorvla_jax.evaluation import metrics, rollout
-    from anchorvla_jax.evaluation.model_runtime import PolicyRuntime
-    from anchorvla_jax.inference.policy import PolicyOptions
-    from anchorvla_jax.sim import tasks as tasks_lib
-
-    t = c.train
-    seeds = [int(v) for v in str(t.eval_seeds).split(",") if v.strip()]
-    policy = PolicyRuntime.from_checkpoint(workdir, PolicyOptions(execute_steps=int(t.eval_execute_steps)))
-    size = int(c.data.sim_demos.image_size or c.model.image_size)
-    env = rollout.make_env(size, None, backend=c.data.sim_demos.backend)
-    log.info("evaluating the final checkpoint: %d canonical episodes per task x seeds %s on the %s backend",
-             t.eval_episodes, seeds, env.backend)
-    result = rollout.evaluate(env, policy, range(tasks_lib.NUM_TASKS), int(t.eval_episodes), seeds,
-                              int(t.eval_batch_size) or None, progress=bool(t.progress_bar))
-    summary = metrics.summarize(result["episodes"])
-    print(metrics.format_table(summary, workdir.name), flush=True)
-    print(f"{len(result['episodes'])} episodes in {result['wall_s']:.0f} s (canonical layouts 0..{t.eval_episodes - 1}"
-          f" of each task, seeds {seeds}); per-episode results in {workdir / 'eval_results.json'}", flush=True)
-    settings = {"episodes_per_task": int(t.eval_episodes), "seeds": seeds, "execute_steps": int(t.eval_execute_steps),
-                "image_size": size, "backend": env.backend, "layouts": "canonical",
-                "interval": "Wilson score, 95%, over episodes x seeds"}
-    (workdir / "eval_results.json").write_text(json.dumps(
-        {"settings": settings, "summary": summary, "episodes": result["episodes"], "wall_s": result["wall_s"]}, indent=1))
-
-    def block(b: dict) -> dict:
-        return {"successes": b["successes"], "n": b["trials"], "success_rate": b["success_rate"], "ci95": b["ci95"],
-                "grasp_rate": b["grasp_rate"]}
-
-    return {"settings": settings, "tasks": {name: block(b) for name, b in summary["tasks"].items()},
-            "average": block(summary["average"]), "retries_per_episode": summary["retries"]["overall"],
-            "wall_s": round(result["wall_s"], 1)}
