@@ -41,7 +41,6 @@ def sim_demos_standardize(c: ml_collections.ConfigDict):
     """The `data.standardize.StandardizeConfig` the simulated demonstrations are converted with: "commanded" keeps
     every step's recorded action (the expert's command: no relabelling from states and no dropped first or last
     step, whose actions are real commands here); "relabelled" is BridgeData's (OpenVLA bridge_orig) handling."""
-
     if c.data.sim_demos.get("action_labels", "relabelled") == "commanded":
         return StandardizeConfig(relabel_actions_from_state=False, drop_first_step=False, drop_last_step=False)
     return StandardizeConfig()
