@@ -39,12 +39,14 @@ def get_config():
     c.data.datasets = []
     # Random layouts, never the canonical evaluation ones (sim.tasks.coincides_with_canonical); the commanded actions
     # as labels (sim_demos.action_labels, the base default).
-    c.data.sim_demos.update(enabled=True, out_dir="runs/sim_tiny/sim_demos", tasks="all", episodes_per_task=8, image_size=64)
+    c.data.sim_demos.update(enabled=True, out_dir="runs/sim_tiny/sim_demos", tasks="all", episodes_per_task=8,
+                            image_size=64)
     c.data.num_threads = 2
 
     c.optimizer.update(learning_rate=1e-3, schedule="cosine", warmup_fraction=0.05, weight_decay=0.0)
 
-    c.train.update(workdir="runs/sim_tiny", total_steps=4000, global_batch_size=16, log_every=10, checkpoint_every=1000, seed=0)
+    c.train.update(workdir="runs/sim_tiny", total_steps=4000, global_batch_size=16, log_every=10,
+                   checkpoint_every=1000, seed=0)
     # The run ends with the final checkpoint closed-loop on all 24 canonical episodes of each task (seed 0).
     c.train.update(eval_episodes=24, eval_seeds="0", eval_execute_steps=1)
     return c

@@ -53,7 +53,8 @@ def evaluate_final_checkpoint(c: ml_collections.ConfigDict, workdir: pathlib.Pat
                 "image_size": size, "backend": env.backend, "layouts": "canonical",
                 "interval": "Wilson score, 95%, over episodes x seeds"}
     (workdir / "eval_results.json").write_text(json.dumps(
-        {"settings": settings, "summary": summary, "episodes": result["episodes"], "wall_s": result["wall_s"]}, indent=1))
+        {"settings": settings, "summary": summary, "episodes": result["episodes"], "wall_s": result["wall_s"]},
+        indent=1))
 
     def block(b: dict) -> dict:
         return {"successes": b["successes"], "n": b["trials"], "success_rate": b["success_rate"], "ci95": b["ci95"],

@@ -48,7 +48,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ensemble_weight", type=float, default=0.01)
     p.add_argument("--num_inference_steps", type=int, default=0, help="DDIM steps (0: the config's)")
     p.add_argument("--anchor_refresh_threshold", type=float, default=None,
-                   help="replace the anchor by the current frame when their mean |pixel difference| (0..255) exceeds this")
+                   help="replace the anchor by the current frame when their mean |pixel difference| (0..255) "
+                        "exceeds this")
     p.add_argument("--dataset_name", default=None, help="whose normalisation statistics un-normalise the actions")
     p.add_argument("--tokenizer", default=None,
                    help="the checkpoint's tokenizer directory when its run's copy (<workdir>/tokenizer) is not "
@@ -154,7 +155,8 @@ def build_policy(args, env=None):
     if not args.checkpoint:  # parse_args refuses this; a Namespace built elsewhere may not have been checked
         raise ValueError("--policy model needs --checkpoint (a workdir or a checkpoints/<step> directory)")
     options = PolicyOptions(
-        execute_steps=args.execute_steps, temporal_ensemble=args.temporal_ensemble, ensemble_weight=args.ensemble_weight,
+        execute_steps=args.execute_steps, temporal_ensemble=args.temporal_ensemble,
+        ensemble_weight=args.ensemble_weight,
         anchor_refresh_threshold=args.anchor_refresh_threshold, num_inference_steps=args.num_inference_steps or None,
         dataset_name=args.dataset_name, cache_anchor_embeddings=not args.no_anchor_cache,
         cache_anchor_prefix=not args.no_anchor_cache,
@@ -201,7 +203,8 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
             from_file = config_lib.model_dict(config_lib.from_file(args.config))
             saved = config_lib.model_dict(policy.experiment_config)
             if from_file != saved:
-                warnings.append(f"the model section of {args.config} differs from the checkpoint's; the checkpoint's is used")
+                warnings.append(f"the model section of {args.config} differs from the checkpoint's; "
+                                "the checkpoint's is used")
     if env is None:
         env = rollout.make_env(camera_size(args, policy, config), args.max_steps or None, backend=args.backend)
     size = env.config.image_width
@@ -230,7 +233,8 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
         "policy": described, "label": label, "tasks": [tasks_lib.TASK_NAMES[t] for t in task_ids],
         "episodes": args.episodes, "seeds": seeds, "max_steps": max_steps or "per-task", "image_size": size,
         "backend": env.backend,
-        "batch_size": args.batch_size or len(result["episodes"]), "interval": "Wilson score, 95%, over episodes x seeds",
+        "batch_size": args.batch_size or len(result["episodes"]),
+        "interval": "Wilson score, 95%, over episodes x seeds",
         "config": args.config,
     }
     results = {"settings": settings, "summary": summary, "episodes": result["episodes"], "warnings": warnings}

@@ -87,7 +87,8 @@ def format_table(summary: dict, label: str) -> str:
     lines.append(label.ljust(label_width) + "".join(_pct(b["success_rate"]).rjust(width) for b in blocks))
     lines.append("  95% CI".ljust(label_width) + "".join(
         f"[{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]".rjust(width) for b in blocks))
-    lines.append("  trials".ljust(label_width) + "".join(f"{b['successes']}/{b['trials']}".rjust(width) for b in blocks))
+    lines.append("  trials".ljust(label_width) + "".join(
+        f"{b['successes']}/{b['trials']}".rjust(width) for b in blocks))
     if any(b.get("invalid") for b in blocks):  # ended early by non-finite actions or a blown-up simulation: failures
         lines.append("  invalid".ljust(label_width) + "".join(f"{b['invalid']}/{b['trials']}".rjust(width)
                                                               for b in blocks))
@@ -113,6 +114,7 @@ def format_retries(summary: dict, label: str) -> str:
 def format_latency(latency: dict) -> str:
     if not latency or latency.get("mean_s") is None:
         return "policy latency: -"
-    return (f"policy latency: {1000 * latency['mean_s']:.2f} ms mean, {1000 * latency['median_s']:.2f} ms median per call "
+    return (f"policy latency: {1000 * latency['mean_s']:.2f} ms mean, "
+            f"{1000 * latency['median_s']:.2f} ms median per call "
             f"over {latency['calls'] - 1 if latency['calls'] > 1 else latency['calls']} calls "
             f"(first call with compilation {latency['first_call_s']:.2f} s)")

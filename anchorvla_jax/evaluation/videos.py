@@ -65,7 +65,8 @@ def write_contact_sheet(task: str, episodes: Sequence[dict], frames: Sequence[np
     tiles = []
     for episode, f in zip(episodes, frames):
         pair = np.concatenate([f[0], f[-1]], axis=1)
-        label = f"ep {episode['episode_id']} s{episode['seed']}: {'OK' if episode['success'] else 'fail'} r{episode['retries']}"
+        label = (f"ep {episode['episode_id']} s{episode['seed']}: "
+                 f"{'OK' if episode['success'] else 'fail'} r{episode['retries']}")
         tiles.append(_annotate(pair, label, "success" if episode["success"] else "failure",
                                GREEN if episode["success"] else RED))
     columns = max(1, min(columns, len(tiles)))

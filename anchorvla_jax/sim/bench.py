@@ -110,7 +110,8 @@ def main(argv=None):
             rate, compile_s = measure(env, batch_size, args.steps, args.repeats)
             batching = env.batch_mode if env.backend == "mjx" else f"C engine, {env.threads} threads"
             rows.append((mode, batch_size, rate, compile_s, batching, env.n_substeps))
-            print(f"  {mode:8s} batch {batch_size:5d}: {rate:10.1f} env-steps/s (compile {compile_s:.0f} s)", flush=True)
+            print(f"  {mode:8s} batch {batch_size:5d}: {rate:10.1f} env-steps/s (compile {compile_s:.0f} s)",
+                  flush=True)
     print(f"\ndevice: {device.device_kind} ({jax.default_backend()}), physics dt {env.sim_dt} s, "
           f"{env.n_substeps} sub-steps per step, image {args.image_size}x{args.image_size}")
     print("| mode | batch | batching | env-steps/s | physics steps/s | compile (s) |")

@@ -116,7 +116,8 @@ def rlds_episode(episode: dict, episode_id: int) -> dict:
     }
 
 
-def write_dataset(episodes: Sequence[dict], out_dir, split: str = "train", episodes_per_shard: int = 500) -> pathlib.Path:
+def write_dataset(episodes: Sequence[dict], out_dir, split: str = "train",
+                  episodes_per_shard: int = 500) -> pathlib.Path:
     """Writes `episodes` (from `collect_episodes`) as `OUT/bridge_sim/1.0.0/`, a TFDS ArrayRecord dataset in the
     BridgeData V2 schema, through the project's one RLDS writer (`data.rlds`, TensorFlow-free)."""
 

@@ -99,7 +99,8 @@ class BridgeEnvConfig:
     def n_substeps(self) -> int:
         n = int(round(self.control_dt / self.physics_timestep))
         if abs(n * self.physics_timestep - self.control_dt) > 1e-9:
-            raise ValueError(f"control_dt {self.control_dt} is not a multiple of physics_timestep {self.physics_timestep}")
+            raise ValueError(f"control_dt {self.control_dt} is not a multiple of "
+                             f"physics_timestep {self.physics_timestep}")
         return n
 
 
@@ -361,7 +362,8 @@ class BridgeEnv:
 
     def tcp(self, state: EnvState):
         """Measured TCP position (B, 3) and rotation (B, 3, 3) from MuJoCo's site."""
-        return state.data.site_xpos[:, self.index.tcp_site], state.data.site_xmat[:, self.index.tcp_site].reshape(-1, 3, 3)
+        return (state.data.site_xpos[:, self.index.tcp_site],
+                state.data.site_xmat[:, self.index.tcp_site].reshape(-1, 3, 3))
 
 
 class MjxBridgeEnv(BridgeEnv):

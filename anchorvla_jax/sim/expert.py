@@ -65,7 +65,8 @@ def init_expert(rng, batch_size: int, noise_scale: float = 0.0) -> ExpertState:
         grasp_yaw=jnp.zeros((batch_size,)),
         hold_offset_z=jnp.zeros((batch_size,)),
         grasp_shift=noise_scale * jax.random.uniform(k_shift, (batch_size,), minval=-0.012, maxval=0.012),
-        carry_height=CARRY_HEIGHT + noise_scale * jax.random.uniform(k_height, (batch_size,), minval=-0.02, maxval=0.03),
+        carry_height=CARRY_HEIGHT + noise_scale * jax.random.uniform(k_height, (batch_size,), minval=-0.02,
+                                                                     maxval=0.03),
         release_from=jnp.zeros((batch_size,)),
         rng=rngs[1:],
     )

@@ -189,12 +189,18 @@ def _robot_xml() -> str:
     # Visual shapes per link in that link's frame, with the masses of REFERENCE 3.8 (the inertia is
     # derived from these shapes).
     link_visuals = [
-        f'<geom name="shoulder_vis" type="capsule" fromto="0 0 0 0 0 0.04" size="0.035" mass="{LINK_MASSES[0]}" {vis} {dark}/>',
-        f'<geom name="upper_arm_vis" type="capsule" fromto="0 0 0 0.04975 0 0.25" size="0.025" mass="{LINK_MASSES[1]}" {vis} {grey}/>',
-        f'<geom name="upper_forearm_vis" type="capsule" fromto="0 0 0 0.175 0 0" size="0.022" mass="{LINK_MASSES[2]}" {vis} {grey}/>',
-        f'<geom name="lower_forearm_vis" type="capsule" fromto="0 0 0 0.075 0 0" size="0.02" mass="{LINK_MASSES[3]}" {vis} {dark}/>',
-        f'<geom name="wrist_vis" type="capsule" fromto="0 0 0 0.065 0 0" size="0.02" mass="{LINK_MASSES[4]}" {vis} {grey}/>',
-        f'<geom name="gripper_vis" type="box" pos="0.03 0 0" size="0.03 0.03 0.02" mass="{LINK_MASSES[5]}" {vis} {dark}/>',
+        '<geom name="shoulder_vis" type="capsule" fromto="0 0 0 0 0 0.04" size="0.035" '
+        f'mass="{LINK_MASSES[0]}" {vis} {dark}/>',
+        '<geom name="upper_arm_vis" type="capsule" fromto="0 0 0 0.04975 0 0.25" size="0.025" '
+        f'mass="{LINK_MASSES[1]}" {vis} {grey}/>',
+        '<geom name="upper_forearm_vis" type="capsule" fromto="0 0 0 0.175 0 0" size="0.022" '
+        f'mass="{LINK_MASSES[2]}" {vis} {grey}/>',
+        '<geom name="lower_forearm_vis" type="capsule" fromto="0 0 0 0.075 0 0" size="0.02" '
+        f'mass="{LINK_MASSES[3]}" {vis} {dark}/>',
+        '<geom name="wrist_vis" type="capsule" fromto="0 0 0 0.065 0 0" size="0.02" '
+        f'mass="{LINK_MASSES[4]}" {vis} {grey}/>',
+        '<geom name="gripper_vis" type="box" pos="0.03 0 0" size="0.03 0.03 0.02" '
+        f'mass="{LINK_MASSES[5]}" {vis} {dark}/>',
     ]
     parts = ['<body name="base_link" pos="0 0 0">',
              f'<geom name="base_vis" type="box" pos="0 0 0.036" size="0.06 0.06 0.036" {vis} {dark}/>']
@@ -213,13 +219,15 @@ def _robot_xml() -> str:
         f'<geom name="gripper_bar_vis" type="box" size="0.008 0.045 0.012" mass="{GRIPPER_BAR_MASS}" {vis} {dark}/>'
         f'<site name="tcp" pos="{TCP_OFFSET - FINGERS_LINK_OFFSET} 0 0" size="0.004"/>'
         '<body name="left_finger_link" gravcomp="1">'
-        f'<joint name="left_finger" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" armature="{FINGER_ARMATURE}"/>'
+        f'<joint name="left_finger" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
+        f'armature="{FINGER_ARMATURE}"/>'
         f'<geom name="left_finger_pad" type="box" pos="{pad_x} {-FINGER_INNER_INSET + hy} 0" size="{hx} {hy} {hz}" '
         f'mass="{FINGER_MASS}" contype="0" conaffinity="0" group="{GROUP_ROBOT}" rgba="0.2 0.2 0.22 1"/>'
 
         "</body>"
         '<body name="right_finger_link" gravcomp="1">'
-        f'<joint name="right_finger" type="slide" axis="0 -1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" armature="{FINGER_ARMATURE}"/>'
+        f'<joint name="right_finger" type="slide" axis="0 -1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
+        f'armature="{FINGER_ARMATURE}"/>'
         f'<geom name="right_finger_pad" type="box" pos="{pad_x} {FINGER_INNER_INSET - hy} 0" size="{hx} {hy} {hz}" '
         f'mass="{FINGER_MASS}" contype="0" conaffinity="0" group="{GROUP_ROBOT}" rgba="0.2 0.2 0.22 1"/>'
 
@@ -276,10 +284,14 @@ def _contact_pairs_xml() -> str:
     parts = []
     for spec in SOURCE_OBJECTS:
         for finger in FINGER_PAD_NAMES:
-            parts.append(f'<pair geom1="{finger}" geom2="{spec.name}" condim="3" friction="{FRICTION_FINGER_OBJECT} {FRICTION_FINGER_OBJECT} 0.005 0.0001 0.0001" solimp="{FINGER_SOLIMP}" solref="{FINGER_SOLREF}"/>')
-        parts.append(f'<pair geom1="table" geom2="{spec.name}" condim="3" friction="{FRICTION_OBJECT_TABLE} {FRICTION_OBJECT_TABLE} 0.005 0.0001 0.0001"/>')
+            parts.append(f'<pair geom1="{finger}" geom2="{spec.name}" condim="3" '
+                         f'friction="{FRICTION_FINGER_OBJECT} {FRICTION_FINGER_OBJECT} 0.005 0.0001 0.0001" '
+                         f'solimp="{FINGER_SOLIMP}" solref="{FINGER_SOLREF}"/>')
+        parts.append(f'<pair geom1="table" geom2="{spec.name}" condim="3" '
+                     f'friction="{FRICTION_OBJECT_TABLE} {FRICTION_OBJECT_TABLE} 0.005 0.0001 0.0001"/>')
     for src, tgt in zip(SOURCE_OBJECTS, TARGET_OBJECTS):
-        parts.append(f'<pair geom1="{tgt.name}" geom2="{src.name}" condim="3" friction="{FRICTION_OBJECT_OBJECT} {FRICTION_OBJECT_OBJECT} 0.005 0.0001 0.0001"/>')
+        parts.append(f'<pair geom1="{tgt.name}" geom2="{src.name}" condim="3" '
+                     f'friction="{FRICTION_OBJECT_OBJECT} {FRICTION_OBJECT_OBJECT} 0.005 0.0001 0.0001"/>')
     # The basket walls are drawn but do not collide: 16 more contacts would cost ~20% of a step,
     # and the eggplant is judged against the target plane only.
     return "\n".join(parts)
@@ -321,7 +333,8 @@ def build_mjcf(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10, 
   <worldbody>
     <light name="key" directional="true" pos="0 0 2" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
     <light name="fill" directional="true" pos="0 0 2" dir="-1 -0.5 -1" diffuse="0.3 0.3 0.3"/>
-    <geom name="table" type="plane" size="0 0 0.05" rgba="0.55 0.42 0.3 1" contype="0" conaffinity="0" group="{GROUP_SCENERY}"/>
+    <geom name="table" type="plane" size="0 0 0.05" rgba="0.55 0.42 0.3 1" contype="0" conaffinity="0" \
+group="{GROUP_SCENERY}"/>
     {_camera_xml("third_person", CAMERA_FLAT)}
     {_camera_xml("third_person_sink", CAMERA_SINK)}
     {_robot_xml()}
@@ -341,7 +354,8 @@ def build_mjcf(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10, 
 
 
 @functools.lru_cache(maxsize=8)
-def build_model(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10, ls_iterations: int = 10) -> mujoco.MjModel:
+def build_model(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10,
+                ls_iterations: int = 10) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(build_mjcf(timestep, solver_iterations, ls_iterations))
 
 

@@ -78,7 +78,8 @@ def load_pretrained_into(params: Any, c: ml_collections.ConfigDict, policy: P.Po
     return params
 
 
-def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None, extra_datasets: list[dict] = ()) -> tuple[TrainSetup, LoopConfig]:
+def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
+          extra_datasets: list[dict] = ()) -> tuple[TrainSetup, LoopConfig]:
     """Everything `loop.run` needs. A `model.prompt_length` of 0 is derived here (and written into `c`) from the
     instructions of the configured frame stores; a caller that brings its own `batches` brings its own data, so
     the length then holds the SimplerEnv instructions only (the truncation guard still counts any cut)."""
@@ -135,7 +136,8 @@ def build(c: ml_collections.ConfigDict, batches=None, stats: dict | None = None,
     if jax.process_index() == 0:
         prompts_lib.write_run_tokenizer(tokenizer, c.train.workdir)
     setup = TrainSetup(
-        mesh=mesh, boxed_abstract_params=boxed, init_params=init_params, loss_fn=lambda p, b, r: P.loss_fn(model, p, b, r),
+        mesh=mesh, boxed_abstract_params=boxed, init_params=init_params,
+        loss_fn=lambda p, b, r: P.loss_fn(model, p, b, r),
         labels=labels, tx=tx, batches=batches, to_device=to_device, global_batch_size=c.train.global_batch_size,
         meta=meta, flops_per_sample=P.training_flops_per_sample(policy, plain), post_init=post_init,
         host_metrics=truncation.pop_metrics,
@@ -147,7 +149,8 @@ def _store_instructions(c: ml_collections.ConfigDict, extra_datasets: list[dict]
     """The distinct instructions of every frame store the run trains on."""
 
     specs = [ds for ds in c.data.datasets if ds["store_dir"]] + list(extra_datasets)
-    return sorted({text for ds in specs for text in FrameStore(ds["store_dir"], ds.get("split", "train")).sample_instructions()})
+    return sorted({text for ds in specs
+                   for text in FrameStore(ds["store_dir"], ds.get("split", "train")).sample_instructions()})
 
 
 def _check_resumed_tokenizer(c: ml_collections.ConfigDict, policy: P.PolicyConfig, tokenizer) -> None:

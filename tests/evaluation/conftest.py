@@ -13,7 +13,8 @@ import pathlib
 import jax
 import pytest
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("ANCHORVLA_TEST_JAX_CACHE", "/tmp/anchorvla_eval_jax_cache"))
+jax.config.update("jax_compilation_cache_dir",
+                  os.environ.get("ANCHORVLA_TEST_JAX_CACHE", "/tmp/anchorvla_eval_jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 BATCH = 4  # one episode of each task

@@ -44,8 +44,8 @@ def test_expert_through_eval_matches_the_simulators_expert_rollout(eval_env, exp
     results, text = expert_results
     episodes = results["episodes"]
     assert [e["task"] for e in episodes] == list(tasks.TASK_NAMES) and all(e["episode_id"] == 0 for e in episodes)
-    final, _ = expert.rollout(eval_env, jax.random.PRNGKey(0), np.zeros(BATCH, np.int32), np.arange(BATCH, dtype=np.int32),
-                              num_steps=eval_env.trace_length)
+    final, _ = expert.rollout(eval_env, jax.random.PRNGKey(0), np.zeros(BATCH, np.int32),
+                              np.arange(BATCH, dtype=np.int32), num_steps=eval_env.trace_length)
     final = jax.device_get(final)
     np.testing.assert_array_equal([e["success"] for e in episodes], final.metrics["success"])
     np.testing.assert_array_equal([e["retries"] for e in episodes], final.metrics["retries"])
@@ -92,8 +92,9 @@ def test_checkpoint_evaluates_end_to_end_and_json_equals_table(eval_env, tiny_ch
     # --compare: the expert's and this checkpoint's results side by side
     (tmp_path / "expert.json").write_text(json.dumps(expert_results[0]))
     plot = tmp_path / "compare.png"
-    compare = cli.run_evaluation(cli.parse_args(["--compare", str(tmp_path / "expert.json"), str(tmp_path / "results.json"),
-                                                 "--output", str(plot)]), out=io.StringIO())
+    compare = cli.run_evaluation(cli.parse_args(["--compare", str(tmp_path / "expert.json"),
+                                                 str(tmp_path / "results.json"), "--output", str(plot)]),
+                                 out=io.StringIO())
     assert compare["labels"] == ["expert", "tiny"]
     with Image.open(plot) as image:
         assert image.size[0] > 300

@@ -166,7 +166,8 @@ def test_execute_k_actions_and_temporal_ensembling(tiny_checkpoint):
     # step 1: the chunk of call 0 (age 1, weight e^0.5) predicted c0[:, 1], the new chunk (age 0) c1[:, 0]
     w_old, w_new = np.exp(0.5), 1.0
     expected = (w_old * np.asarray(c0[:, 1]) + w_new * np.asarray(c1[:, 0])) / (w_old + w_new)
-    np.testing.assert_allclose(np.asarray(a1[:, 0]), np.asarray(rt.bridge_to_env_action(jnp.asarray(expected))), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(a1[:, 0]), np.asarray(rt.bridge_to_env_action(jnp.asarray(expected))),
+                               atol=1e-5)
     with pytest.raises(ValueError, match="execute_steps=1"):
         PolicyOptions(temporal_ensemble=True, execute_steps=2)
 

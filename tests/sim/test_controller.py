@@ -14,7 +14,7 @@ def test_forward_kinematics_matches_mujoco_site():
     data = mujoco.MjData(model)
     index = scene.scene_index(model)
     rng = np.random.default_rng(0)
-    lo = np.array([l for l, _ in scene.JOINT_LIMITS]) * 0.8
+    lo = np.array([low for low, _ in scene.JOINT_LIMITS]) * 0.8
     hi = np.array([h for _, h in scene.JOINT_LIMITS]) * 0.8
     fk = jax.jit(controller.tcp_pose)
     for _ in range(5):

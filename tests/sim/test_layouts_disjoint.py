@@ -16,7 +16,8 @@ def test_rule_on_shifted_and_turned_canonical_layouts():
         src, yaw, tgt = c["source_xy"][task], c["source_yaw"][task], c["target_xy"][task]
         t = np.full(24, task)
         assert tasks.coincides_with_canonical(t, src, yaw, tgt).all()
-        assert tasks.coincides_with_canonical(t, src + [0.012, 0.0], yaw + np.pi, tgt - [0.0, 0.012]).all()  # box: half turn
+        # box: half turn
+        assert tasks.coincides_with_canonical(t, src + [0.012, 0.0], yaw + np.pi, tgt - [0.0, 0.012]).all()
         # 2.5 cm off the grids (cube corners 5 cm apart; the eggplant's grid is 2 cm x 1 cm, its basket never moves)
         if task != tasks.EGGPLANT:
             assert not tasks.coincides_with_canonical(t, src + [0.025, 0.0], yaw, tgt + [0.025, 0.0]).any()

@@ -23,7 +23,8 @@ def make_store(directory: str | pathlib.Path, num_episodes: int = 6, episode_len
     directory = pathlib.Path(directory)
     if not (directory / "store.json").exists():
         directory.parent.mkdir(parents=True, exist_ok=True)
-        make_synthetic_store(directory, num_episodes=num_episodes, episode_length=episode_length, image_size=64, seed=seed)
+        make_synthetic_store(directory, num_episodes=num_episodes, episode_length=episode_length, image_size=64,
+                             seed=seed)
     return str(directory)
 
 

@@ -87,7 +87,8 @@ def capture_initial_params(sink: dict):
 
     def hook(params):
         for name, leaf, spec, distinct in param_layouts(params):
-            sink[name] = {"value": np.asarray(leaf), "spec": spec, "shape": list(leaf.shape), "distinct_shards": distinct}
+            sink[name] = {"value": np.asarray(leaf), "spec": spec, "shape": list(leaf.shape),
+                          "distinct_shards": distinct}
         return params
 
     return hook

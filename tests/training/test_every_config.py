@@ -46,8 +46,8 @@ def robot_store(root: pathlib.Path, cameras: tuple[str, ...], state_dim: int, ac
             observation["state"] = rng.uniform(-1, 1, (6, state_dim)).astype(np.float32)
             episodes.append({"steps": {"observation": observation, "language_instruction": f"task {i}",
                                        "action": rng.uniform(-1, 1, (6, action_dim)).astype(np.float32)}})
-        source = rlds_writer.write_rlds_dataset(episodes, root / f"rlds_{store.name}", "robot", "train", camera_names=cameras,
-                                         state_dim=state_dim, action_dim=action_dim)
+        source = rlds_writer.write_rlds_dataset(episodes, root / f"rlds_{store.name}", "robot", "train",
+                                                camera_names=cameras, state_dim=state_dim, action_dim=action_dim)
         options = convert.ConvertOptions(cameras=cameras, standardize=StandardizeConfig.joint_space())
         convert.convert_dataset(source, store, options, progress=False)
     return str(store)

@@ -70,7 +70,8 @@ def test_system_exit_passes_through_the_distributed_error_guard():
 
 def _run_with_nan(workdir, store_dir, policy: str, nan_at: int, total_steps: int):
     return _train_entry.build_and_run(
-        str(workdir), store_dir, {"train.total_steps": total_steps, "train.checkpoint_every": 2, "train.nan_policy": policy},
+        str(workdir), store_dir,
+        {"train.total_steps": total_steps, "train.checkpoint_every": 2, "train.nan_policy": policy},
         nan_at=nan_at)
 
 
@@ -112,7 +113,8 @@ def test_checkpoint_of_another_model_configuration_is_refused(reference_run, sto
 def test_init_from_a_checkpoint_restores_exactly_its_parameters(reference_run, store_dir, tmp_root):
     source = reference_run["workdir"]
     saved = _tiny.checkpoint_state(source)["params"]
-    config = _tiny.tiny_config(str(tmp_root / "finetune"), store_dir, **{"init.checkpoint_path": str(source / "checkpoints")})
+    config = _tiny.tiny_config(str(tmp_root / "finetune"), store_dir,
+                               **{"init.checkpoint_path": str(source / "checkpoints")})
     train_setup, _ = setup.build(config)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), saved)

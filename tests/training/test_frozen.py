@@ -19,7 +19,8 @@ def test_frozen_groups_bitwise_unchanged_trainable_changed(reference_run):
     # The spatial encoder's blocks and norm (its own rule) and the vision tower (optimizer.frozen) are frozen;
     # the SE's scale token and projections, the language model, adapter and head train.
     se_trainable = re.compile(r"^spatial_encoder/(scale_token|proj_embed|final_projection)")
-    frozen = [k for k in final if (k.startswith("spatial_encoder/") and not se_trainable.search(k)) or k.startswith("vlm/visual/")]
+    frozen = [k for k in final
+              if (k.startswith("spatial_encoder/") and not se_trainable.search(k)) or k.startswith("vlm/visual/")]
     trainable = [k for k in final if k not in frozen]
     assert any(k.startswith("spatial_encoder/") for k in frozen) and any(k.startswith("vlm/visual/") for k in frozen)
     assert any(se_trainable.search(k) for k in trainable) and any(k.startswith("head/") for k in trainable)

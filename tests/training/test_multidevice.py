@@ -81,7 +81,8 @@ def test_eight_devices_data2_fsdp4_match_one_device(multidevice_run, store_dir, 
     assert report["device_count"] == 8 and report["step"] == MULTIDEVICE_STEPS
     restored = report["params"]
     assert "fsdp" in restored[kernel]["spec"] and restored[kernel]["distinct_shards"] == 4, restored[kernel]
-    sums = {key: float(np.asarray(leaf, np.float64).sum()) for key, leaf, _, _ in _train_entry.param_layouts(states["one"].params)}
+    sums = {key: float(np.asarray(leaf, np.float64).sum())
+            for key, leaf, _, _ in _train_entry.param_layouts(states["one"].params)}
     assert restored.keys() == sums.keys()
     for key, expected in sums.items():
         assert restored[key]["sum"] == expected, (key, restored[key]["sum"], expected)

@@ -53,7 +53,8 @@ class _Decoder(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return layers.BlockStack(_Block, {}, num_layers=3, options=layers.StackOptions(scan=self.scan), name="layers")(x)
+        return layers.BlockStack(_Block, {}, num_layers=3, options=layers.StackOptions(scan=self.scan),
+                                 name="layers")(x)
 
 
 def _decay_by_path(scan: bool) -> tuple[dict, dict]:
@@ -67,7 +68,8 @@ def test_weight_decay_reaches_the_same_tensors_whether_a_stack_is_scanned_or_not
     scanned, boxed = _decay_by_path(scan=True)
     unrolled, _ = _decay_by_path(scan=False)
     assert nn.meta.unbox(boxed)["layers"]["layers"]["proj"]["bias"].shape == (3, 8)  # 2-d through the layer axis only
-    assert scanned == {"layers/layers/proj/kernel": True, "layers/layers/proj/bias": False, "layers/layers/norm/scale": False}
+    assert scanned == {"layers/layers/proj/kernel": True, "layers/layers/proj/bias": False,
+                       "layers/layers/norm/scale": False}
     assert unrolled == {f"layers/layers_{i}/{name}": decayed for i in range(3)
                         for name, decayed in (("proj/kernel", True), ("proj/bias", False), ("norm/scale", False))}
 
@@ -75,7 +77,8 @@ def test_weight_decay_reaches_the_same_tensors_whether_a_stack_is_scanned_or_not
     params = nn.meta.unbox(boxed)
     params = jax.tree_util.tree_map(lambda x: x + 1.0, params)  # non-zero biases and kernels
     labels = opt.trainable_labels(params)
-    tx = opt.make_optimizer(opt.OptimizerConfig(learning_rate=1e-1, weight_decay=0.5), labels, decay=opt.decay_mask(boxed))
+    tx = opt.make_optimizer(opt.OptimizerConfig(learning_rate=1e-1, weight_decay=0.5), labels,
+                            decay=opt.decay_mask(boxed))
     updates, _ = tx.update(jax.tree_util.tree_map(jnp.zeros_like, params), tx.init(params), params)
     moved = jax.tree_util.tree_map(lambda u: bool(jnp.any(u != 0)), updates)["layers"]["layers"]
     assert moved == {"proj": {"kernel": True, "bias": False}, "norm": {"scale": False}}

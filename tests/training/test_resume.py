@@ -36,7 +36,8 @@ def test_sigkill_after_checkpoint_then_resume_is_bitwise_exact(reference_run, st
     assert process.returncode == -9
 
     checkpoints = workdir / "checkpoints"
-    assert sorted(p.name for p in checkpoints.iterdir() if p.name.isdigit()) == [str(N)], "checkpoint N must be the only one"
+    assert sorted(p.name for p in checkpoints.iterdir() if p.name.isdigit()) == [str(N)], \
+        "checkpoint N must be the only one"
     killed_frames = [json.loads(line) for line in record.read_text().splitlines()]
     assert len(killed_frames) == N + 1  # batch N + 1 was served and trained, but never checkpointed
 

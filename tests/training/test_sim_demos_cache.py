@@ -12,7 +12,7 @@ import sys
 
 import numpy as np
 
-from anchorvla_jax.data import rlds_writer
+from anchorvla_jax.data import rlds, rlds_writer
 from anchorvla_jax.data.store import FrameStore, store_identity
 from anchorvla_jax.sim import collect
 from anchorvla_jax.training import config as config_lib
@@ -57,7 +57,8 @@ def test_changed_demonstrations_rebuild_the_store_and_a_moved_run_directory_reus
     assert store_identity(moved["store_dir"]) == identity  # the same store: a checkpoint's data position fits it
 
 
-def test_simulated_demonstrations_train_on_the_commanded_actions_and_a_label_change_rebuilds_the_store(tmp_path, caplog):
+def test_simulated_demonstrations_train_on_the_commanded_actions_and_a_label_change_rebuilds_the_store(tmp_path,
+                                                                                                          caplog):
     """Issue 19: the simulator executes the recorded commands, so those are the labels (every step, the first and
     last included); BridgeData's relabelling from achieved states (70-90% of the commands, a step late) is opt-in,
     and switching between the two rebuilds the cached store instead of failing."""
