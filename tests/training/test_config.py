@@ -199,7 +199,8 @@ def test_the_train_and_optimizer_keys_are_their_dataclasses_fields():
     c = config_lib.base_config()
     loop_fields = {f.name: f.default for f in dataclasses.fields(LoopConfig)}
     assert {k: c.train[k] for k in loop_fields} == loop_fields
-    assert set(c.train) - set(loop_fields) == {"global_batch_size", "max_truncated_fraction"}
+    assert set(c.train) - set(loop_fields) == {"global_batch_size", "max_truncated_fraction", "eval_episodes",
+                                              "eval_seeds", "eval_execute_steps", "eval_batch_size"}
     optimizer_fields = {f.name: f.default for f in dataclasses.fields(OptimizerConfig) if f.name != "total_steps"}
     assert {k: c.optimizer[k] for k in optimizer_fields} == optimizer_fields
     assert set(c.optimizer) == set(optimizer_fields)
@@ -208,7 +209,7 @@ def test_the_train_and_optimizer_keys_are_their_dataclasses_fields():
     assert config_lib.loop_config(c).max_skipped_steps == 7
     optimizer = config_lib.optimizer_config(c)
     assert optimizer.grad_clip_norm == 0.5 and optimizer.frozen == ("^vlm/",)
-    assert optimizer.total_steps == c.train.total_steps == 240
+    assert optimizer.total_steps == c.train.total_steps == 4000
     with pytest.raises(ValueError, match="nan_policy"):
         c.train.nan_policy = "ignore"
         config_lib.validate(c)
