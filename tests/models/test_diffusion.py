@@ -174,10 +174,12 @@ def _diffusers_loop(sampler, beta_schedule, num_train, num_steps, x_T, torch_dty
 def test_whole_loops(beta_schedule, num_train, num_steps):
     """10- and 50-step DDIM (eta 0) and DDPM loops under AV's clip/alpha settings, same eps function and noise.
 
-    10-step loops agree to 1e-6. Over 50 steps XLA's CPU code (it fuses a*b + c into FMAs, one rounding fewer
-    than torch) and torch differ by ~1 ulp per step, and each step multiplies earlier differences by up to
-    sqrt(abar_prev / abar_t); the loops then agree to 3e-6, and a float64 diffusers run shows that our float32
-    loop is no further from the exact answer than diffusers' own float32 loop is (x1.5 + 1e-6).
+    XLA's CPU code (it fuses a*b + c into FMAs, one rounding fewer than torch) and torch differ by ~1 ulp per step,
+    and each step multiplies earlier differences by up to sqrt(abar_prev / abar_t); how much fusing happens depends
+    on the CPU (a 10-step linear-1000 DDIM loop agreed to 1e-6 on the CI machines of 2026-12 and differed by 1.25e-6
+    on an AMD EPYC VM on 2026-12-24). So the loops must agree to 3e-6, and a float64 diffusers run must show that our
+    float32 loop is no further from the exact answer than diffusers' own float32 loop is (x1.5 + 1e-6): the accuracy
+    criterion, which does not depend on the CPU.
     """
     kw = dict(clip_sample=True, set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")
     x_T = np.random.default_rng(num_train + num_steps).standard_normal(SHAPE).astype(np.float32)
@@ -194,10 +196,9 @@ def test_whole_loops(beta_schedule, num_train, num_steps):
                                                      sampler=sampler, num_inference_steps=num_steps, **kw))
         ours = _loop_jit(schedule, denoise, x_T, step_noise)
         err = _max_err(ours, theirs)
-        assert err < (TOL if num_steps <= 10 else 3 * TOL), (sampler, err)
-        if num_steps > 10:
-            exact, _ = _diffusers_loop(sampler, beta_schedule, num_train, num_steps, x_T, torch.float64, config_kw)
-            assert _max_err(ours, exact) <= 1.5 * _max_err(theirs, exact) + TOL, (sampler, err)
+        assert err < 3 * TOL, (sampler, err)
+        exact, _ = _diffusers_loop(sampler, beta_schedule, num_train, num_steps, x_T, torch.float64, config_kw)
+        assert _max_err(ours, exact) <= 1.5 * _max_err(theirs, exact) + TOL, (sampler, err)
 
 
 _loop_jit = jax.jit(D.sample_loop, static_argnums=(1,))
