@@ -79,7 +79,7 @@ def main(argv=None):
                              "--out DIR); the prompt length is derived from it (default: the byte tokenizer)")
     parser.add_argument("--no-anchor-cache", action="store_true",
                         help="recompute the anchor's ViT embeddings and decoder prefix every step "
-                             "(eval.py --no_anchor_cache)")
+                             "(eval.py --no-anchor-cache)")
     parser.add_argument("--out", default=None, help="summary JSON (the per-episode results go next to it)")
     parser.add_argument("--opt", default="", help="comma-separated inference options applied to the training-layout "
                         f"weights before the runtime is built: {', '.join(config_lib.INFERENCE_LAYOUTS)} "
@@ -115,8 +115,8 @@ def main(argv=None):
     runtime = make_runtime(not args.no_anchor_cache)
     out_json = args.out or "/tmp/eval_full_gpu.json"
     eval_args = cli.parse_args([
-        "--episodes", str(args.episodes), "--seeds", "0", "--max_steps", str(args.max_steps),
-        "--image_size", str(args.image_size), "--output", out_json.replace(".json", "_episodes.json"),
+        "--episodes", str(args.episodes), "--seeds", "0", "--max-steps", str(args.max_steps),
+        "--image-size", str(args.image_size), "--output", out_json.replace(".json", "_episodes.json"),
         "--label", "anchor4d-random",  # progress bar on: a run cut off by its time limit shows how far it got
     ])
     summary = {"device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"), "jax": jax.__version__,

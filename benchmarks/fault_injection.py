@@ -291,7 +291,7 @@ def _(tmp):
                   rlds.RldsFormatError, str(shard), "missing")
 
 
-@case("training data: corrupt JPEG stored with --no_verify_images", "error naming store, frame, episode, camera")
+@case("training data: corrupt JPEG stored with --no-verify-images", "error naming store, frame, episode, camera")
 def _(tmp):
     from anchorvla_jax.data import convert, pipeline
     from anchorvla_jax.data.store import FrameStoreError
@@ -527,9 +527,9 @@ def _eval_case(arguments, *words):
 
 case("eval.py --episodes 0", "error naming --episodes")(_eval_case(["--episodes", "0"], "--episodes 0"))
 case("eval.py --seeds ,", "error naming --seeds")(_eval_case(["--seeds", ","], "names no seed"))
-case("eval.py --max_steps -5", "error naming --max_steps")(_eval_case(["--max_steps", "-5"], "--max_steps -5"))
-case("eval.py --batch_size -4", "error naming --batch_size")(_eval_case(["--batch_size", "-4"], "--batch_size -4"))
-case("eval.py --episodes 30", "error: needs --random_layouts")(_eval_case(["--episodes", "30"], "--random_layouts"))
+case("eval.py --max-steps -5", "error naming --max-steps")(_eval_case(["--max-steps", "-5"], "--max-steps -5"))
+case("eval.py --batch-size -4", "error naming --batch-size")(_eval_case(["--batch-size", "-4"], "--batch-size -4"))
+case("eval.py --episodes 30", "error: needs --random-layouts")(_eval_case(["--episodes", "30"], "--random-layouts"))
 
 
 # ------------------------------------------------------------------------------------------ Qwen loader cases
@@ -621,7 +621,7 @@ import sys
 from anchorvla_jax.data import convert, rlds, rlds_writer
 rlds._tfds()  # the slow import, before the clock starts
 print("READY", flush=True)
-sys.exit(convert.main(["--src", sys.argv[1], "--dst", sys.argv[2], "--workers", "1", "--no_progress"]))
+sys.exit(convert.main(["--src", sys.argv[1], "--dst", sys.argv[2], "--workers", "1", "--no-progress"]))
 """
 
 

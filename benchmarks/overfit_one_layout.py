@@ -70,7 +70,7 @@ def main(argv=None):
     p.add_argument("--noise", type=float, default=0.5)
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--trials", type=int, default=8, help="closed-loop episodes (policy seeds) on the layout")
-    p.add_argument("--execute_steps", type=int, default=1)
+    p.add_argument("--execute-steps", type=int, default=1)
     p.add_argument("--workdir", default="runs/overfit")
     p.add_argument("--set", action="append", default=[], help="config override a.b=value (repeatable)")
     args = p.parse_args(argv)

@@ -1,6 +1,6 @@
 """Loader throughput: samples/s at 1, 2, 4 ... workers, as a table.
 
-    python -m anchorvla_jax.data.bench --make_synthetic /tmp/synth_store      # 256x256 JPEG frames
+    python -m anchorvla_jax.data.bench --make-synthetic /tmp/synth_store      # 256x256 JPEG frames
     python -m anchorvla_jax.data.bench --store /tmp/synth_store [--workers 1,2,4] [--seconds 10]
 
 A sample is what training consumes: anchor (episode's first frame) + current image decoded, resized
@@ -114,14 +114,14 @@ def _cpu_seconds() -> float:
 def main(argv=None) -> int:
     parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--store", help="frame store to read")
-    parser.add_argument("--make_synthetic", metavar="DIR", help="write a synthetic 256x256 store to DIR and exit")
+    parser.add_argument("--make-synthetic", metavar="DIR", help="write a synthetic 256x256 store to DIR and exit")
     parser.add_argument("--episodes", type=int, default=64)
     parser.add_argument("--workers", default=None, help="comma-separated worker counts (default 1,2,4..ncpu*2)")
     parser.add_argument("--modes", default="threads,processes")
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--anchor_mode", default="first_frame")
-    parser.add_argument("--image_backend", default="pil", help="pil or opencv")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--anchor-mode", default="first_frame")
+    parser.add_argument("--image-backend", default="pil", help="pil or opencv")
     args = parser.parse_args(argv)
     if args.make_synthetic:
         start = time.perf_counter()
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         print(f"synthetic store: {args.make_synthetic} ({time.perf_counter() - start:.1f} s)")
         return 0
     if not args.store:
-        parser.error("--store or --make_synthetic is required")
+        parser.error("--store or --make-synthetic is required")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if args.workers:
         counts = [int(v) for v in args.workers.split(",")]

@@ -1,7 +1,7 @@
 """One-time conversion of an RLDS dataset (TFRecord or ArrayRecord) into a frame store (see store.py).
 
     python -m anchorvla_jax.data.convert --src .../bridge_dataset/1.0.0 --dst /data/bridge_store \
-        [--cameras image_0] [--workers 8] [--skip_bad_episodes]
+        [--cameras image_0] [--workers 8] [--skip-bad-episodes]
 
 Each source shard is converted by one worker process into `<dst's partial dir>/parts/<split>-XXXXX/`,
 finished by a DONE file. The store is assembled in the partial directory and renamed to `--dst` only
@@ -16,7 +16,7 @@ its path, so a moved dataset or run directory is the same source, and a finished
 
 Every episode is validated (steps, shapes, finite values, every JPEG decodes to the declared shape).
 A bad episode stops the conversion with an error that names file, episode, step and field; with
-`--skip_bad_episodes` it is skipped with a warning and counted (with its reason) in store.json and
+`--skip-bad-episodes` it is skipped with a warning and counted (with its reason) in store.json and
 stats.json. A record that fails its checksum inside intact framing costs that one episode; a truncated shard
 costs the episodes after the cut, each counted. Nothing is dropped silently.
 """
@@ -55,7 +55,7 @@ class BadEpisodeError(ValueError):
 
 
 class BadEpisodeWarning(UserWarning):
-    """An episode was skipped because of --skip_bad_episodes (it is counted in the store's statistics)."""
+    """An episode was skipped because of --skip-bad-episodes (it is counted in the store's statistics)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,7 +152,7 @@ def validate_episode(episode: dict[str, Any], cameras: Sequence[str],
     num_steps = len(action)
     if num_steps == 0:
         raise BadEpisodeError(f"{where}: empty episode (0 steps) in field steps. Drop it from the source or use "
-                              "--skip_bad_episodes.")
+                              "--skip-bad-episodes.")
     if state.shape != (num_steps, state_dim):
         raise BadEpisodeError(f"{where}: field steps/observation/state has shape {state.shape}, expected "
                               f"({num_steps}, {state_dim}).")
@@ -164,7 +164,7 @@ def validate_episode(episode: dict[str, Any], cameras: Sequence[str],
         if bad is not None:
             step, dim, value = bad
             raise BadEpisodeError(f"{where}, step {step}: field {field} dim {dim} is {value} (not finite). Fix the "
-                                  "source episode or use --skip_bad_episodes.")
+                                  "source episode or use --skip-bad-episodes.")
     if len(steps["language_instruction"]) != num_steps:
         raise BadEpisodeError(f"{where}: field steps/language_instruction has {len(steps['language_instruction'])} "
                               f"entries for {num_steps} steps.")
@@ -187,7 +187,7 @@ def validate_episode(episode: dict[str, Any], cameras: Sequence[str],
             except Exception as error:  # noqa: BLE001 - PIL raises several types for bad bytes
                 raise BadEpisodeError(f"{where}, step {step}: field {field} is not a decodable JPEG "
                                       f"({type(error).__name__}: {error}). Fix the source or use "
-                                      "--skip_bad_episodes.") from error
+                                      "--skip-bad-episodes.") from error
             if pixels.shape != tuple(image_shapes[camera]):
                 raise BadEpisodeError(f"{where}, step {step}: field {field} decodes to shape {pixels.shape} but "
                                       f"features.json declares {tuple(image_shapes[camera])}.")
@@ -575,18 +575,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="comma-separated cameras to store (default image_0; '' stores none)")
     parser.add_argument("--splits", default=None, help="comma-separated splits (default: all)")
     parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1))
-    parser.add_argument("--skip_bad_episodes", action="store_true",
+    parser.add_argument("--skip-bad-episodes", action="store_true",
                         help="skip (warn and count) bad episodes instead of stopping")
-    parser.add_argument("--no_verify_images", action="store_true", help="do not decode every JPEG once")
-    parser.add_argument("--keep_unlabeled", action="store_true",
+    parser.add_argument("--no-verify-images", action="store_true", help="do not decode every JPEG once")
+    parser.add_argument("--keep-unlabeled", action="store_true",
                         help="sample episodes with no instruction (default: OpenVLA's skip_unlabeled)")
-    parser.add_argument("--keep_first_step", action="store_true", help="sample step 0 (Octo) instead of dropping it")
-    parser.add_argument("--no_relabel", action="store_true", help="keep recorded deltas instead of s[t+1]-s[t]")
-    parser.add_argument("--joint_actions", action="store_true",
+    parser.add_argument("--keep-first-step", action="store_true", help="sample step 0 (Octo) instead of dropping it")
+    parser.add_argument("--no-relabel", action="store_true", help="keep recorded deltas instead of s[t+1]-s[t]")
+    parser.add_argument("--joint-actions", action="store_true",
                         help="a joint-space robot (e.g. xLerobot, 12-d): keep the recorded actions of every step, "
                              "without BridgeData's relabelling, angle wrapping, gripper binarising or step drops")
     parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--no_progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     cameras = tuple(c for c in args.cameras.split(",") if c)

@@ -1,11 +1,11 @@
 """Loader memory over a long run: resident memory must stay flat (issue 4, acceptance 5).
 
-    python -m anchorvla_jax.data.memory_bench --store /tmp/synth_store --minutes 20 [--warmup_minutes 2]
+    python -m anchorvla_jax.data.memory_bench --store /tmp/synth_store --minutes 20 [--warmup-minutes 2]
 
 Runs the training pipeline (augmentation on, infinite shuffled epochs, the given threads / worker
 processes) for `--minutes`, samples the resident set size (this process plus its grain workers) every
 `--interval` seconds, and reports the growth after warm-up: (final RSS - RSS at the end of warm-up) /
-RSS at the end of warm-up, and the maximum. Exits 1 if it exceeds `--max_growth` (default 10%).
+RSS at the end of warm-up, and the maximum. Exits 1 if it exceeds `--max-growth` (default 10%).
 The tf.data loaders of Octo and OpenVLA are known to grow without bound; this is the check that ours
 does not.
 """
@@ -49,13 +49,13 @@ def main(argv=None) -> int:
     parser = ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--store", required=True)
     parser.add_argument("--minutes", type=float, default=20.0)
-    parser.add_argument("--warmup_minutes", type=float, default=2.0)
+    parser.add_argument("--warmup-minutes", type=float, default=2.0)
     parser.add_argument("--interval", type=float, default=10.0, help="seconds between RSS samples")
-    parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--num_threads", type=int, default=2)
-    parser.add_argument("--worker_count", type=int, default=0)
-    parser.add_argument("--image_backend", default="pil")
-    parser.add_argument("--max_growth", type=float, default=0.10)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--num-threads", type=int, default=2)
+    parser.add_argument("--worker-count", type=int, default=0)
+    parser.add_argument("--image-backend", default="pil")
+    parser.add_argument("--max-growth", type=float, default=0.10)
     args = parser.parse_args(argv)
 
 

@@ -260,11 +260,11 @@ class SampleLoader:
             except Exception as error:  # noqa: BLE001 - PIL and OpenCV raise several types for bad bytes
                 verified = store.manifest.get("options", {}).get("verify_images", True)
                 why = ("its frame file changed after the conversion, which decoded every JPEG" if verified else
-                       "the store was converted with --no_verify_images")
+                       "the store was converted with --no-verify-images")
                 raise FrameStoreError(
                     f"{store.describe_frame(index)}, camera {camera}: the stored JPEG does not decode "
                     f"({type(error).__name__}: {error}); {why}. Convert it again with verification (the default), "
-                    "which names such an episode or skips it (--skip_bad_episodes).") from error
+                    "which names such an episode or skips it (--skip-bad-episodes).") from error
             flipped = bool(rng.uniform() < augmentation.hflip_probability) if per_image else flip
             return (pixels[:, ::-1] if flipped else pixels), flipped
 

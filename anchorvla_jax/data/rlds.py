@@ -222,7 +222,7 @@ def read_episode(dataset: RldsDataset, record: bytes, source: str, index_in_file
     if missing:
         raise RldsFormatError(
             f"{where}: missing feature(s) {missing} that features.json declares. The episode was written "
-            "with a different schema; regenerate it or drop it with --skip_bad_episodes.")
+            "with a different schema; regenerate it or drop it with --skip-bad-episodes.")
 
     available_cameras = dataset.camera_names
     if camera_names is None:

@@ -30,39 +30,39 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--policy", choices=("model", "expert", "random"), default="model")
     p.add_argument("--tasks", default="all", help="'all' or comma-separated task names (widowx_...)")
     p.add_argument("--episodes", type=int, default=24,
-                   help="episodes per task: SimplerEnv's canonical layouts 0..23 (more needs --random_layouts)")
-    p.add_argument("--random_layouts", action="store_true",
+                   help="episodes per task: SimplerEnv's canonical layouts 0..23 (more needs --random-layouts)")
+    p.add_argument("--random-layouts", action="store_true",
                    help="allow --episodes above 24: episodes 24.. get random layouts drawn from the seed")
-    p.add_argument("--max_steps", type=int, default=None,
+    p.add_argument("--max-steps", type=int, default=None,
                    help="the same step limit for every task (the paper: 120); default (or 0): SimplerEnv's per-task "
                         "limits, 60 / 60 / 60 / 120")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (policy sampling noise, random layouts)")
-    p.add_argument("--batch_size", type=int, default=0, help="envs per batch (0: all episodes in one batch)")
+    p.add_argument("--batch-size", type=int, default=0, help="envs per batch (0: all episodes in one batch)")
     p.add_argument("--backend", choices=("auto",) + sim.BACKENDS, default="auto",
                    help="the simulator's physics: MuJoCo's C engine on a thread pool, or MJX (auto: mujoco on a CPU "
                         "host, else mjx); both run the same scene, controller and success rules")
-    p.add_argument("--image_size", type=int, default=0,
+    p.add_argument("--image-size", type=int, default=0,
                    help="camera resolution (0: the config's sim_demos.image_size, else the model's image size)")
-    p.add_argument("--execute_steps", type=int, default=1, help="actions executed per policy call (k)")
-    p.add_argument("--temporal_ensemble", action="store_true", help="ACT-style temporal ensembling (k = 1)")
-    p.add_argument("--ensemble_weight", type=float, default=0.01)
-    p.add_argument("--num_inference_steps", type=int, default=0, help="DDIM steps (0: the config's)")
-    p.add_argument("--anchor_refresh_threshold", type=float, default=None,
+    p.add_argument("--execute-steps", type=int, default=1, help="actions executed per policy call (k)")
+    p.add_argument("--temporal-ensemble", action="store_true", help="ACT-style temporal ensembling (k = 1)")
+    p.add_argument("--ensemble-weight", type=float, default=0.01)
+    p.add_argument("--num-inference-steps", type=int, default=0, help="DDIM steps (0: the config's)")
+    p.add_argument("--anchor-refresh-threshold", type=float, default=None,
                    help="replace the anchor by the current frame when their mean |pixel difference| (0..255) "
                         "exceeds this")
-    p.add_argument("--dataset_name", default=None, help="whose normalisation statistics un-normalise the actions")
+    p.add_argument("--dataset-name", default=None, help="whose normalisation statistics un-normalise the actions")
     p.add_argument("--tokenizer", default=None,
                    help="the checkpoint's tokenizer directory when its run's copy (<workdir>/tokenizer) is not "
                         "found; refused unless it is the tokenizer the checkpoint recorded")
-    p.add_argument("--no_anchor_cache", action="store_true",
+    p.add_argument("--no-anchor-cache", action="store_true",
                    help="recompute the anchor's ViT embeddings and the decoder's prefix every step, as the reference "
                         "does (the cached path is exact; this is for checking it)")
     p.add_argument("--output", default="results.json", help="per-episode results and the summary (JSON)")
-    p.add_argument("--video_dir", default=None, help="one GIF per episode and one contact sheet per task")
+    p.add_argument("--video-dir", default=None, help="one GIF per episode and one contact sheet per task")
     p.add_argument("--label", default=None, help="row label in the table (default: the policy / checkpoint)")
     p.add_argument("--compare", nargs="+", default=None, metavar="RESULTS_JSON",
                    help="plot success per task of several result files side by side (to --output, a .png)")
-    p.add_argument("--no_progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     problems = argument_problems(args)
     if problems:  # before anything is built or compiled; argparse prints the usage and exits with status 2
@@ -83,7 +83,7 @@ def argument_problems(args: argparse.Namespace) -> list[str]:
         if value is None and allowed_none:
             return
         if value is None or not math.isfinite(value) or value < minimum:
-            problems.append(f"--{name} {value}: must be a number >= {minimum}")
+            problems.append(f"--{name.replace('_', '-')} {value}: must be a number >= {minimum}")
 
     if args.compare:
         problems += [f"--compare: {path} does not exist" for path in args.compare if not pathlib.Path(path).is_file()]
@@ -91,7 +91,7 @@ def argument_problems(args: argparse.Namespace) -> list[str]:
     at_least("episodes", 1)
     if args.episodes > tasks_lib.NUM_CANONICAL_EPISODES and not getattr(args, "random_layouts", False):
         problems.append(f"--episodes {args.episodes}: SimplerEnv has {tasks_lib.NUM_CANONICAL_EPISODES} canonical "
-                        "layouts per task; pass --random_layouts to run the episodes past them on random layouts "
+                        "layouts per task; pass --random-layouts to run the episodes past them on random layouts "
                         "drawn from the seed, or ask for at most 24")
     at_least("max_steps", 0, allowed_none=True)
     at_least("batch_size", 0)
@@ -102,8 +102,8 @@ def argument_problems(args: argparse.Namespace) -> list[str]:
     at_least("ensemble_weight", 0)
     at_least("anchor_refresh_threshold", 0, allowed_none=True)
     if args.temporal_ensemble and args.execute_steps != 1:
-        problems.append(f"--temporal_ensemble with --execute_steps {args.execute_steps}: ensembling averages a "
-                        "prediction for every step, so it needs --execute_steps 1")
+        problems.append(f"--temporal-ensemble with --execute-steps {args.execute_steps}: ensembling averages a "
+                        "prediction for every step, so it needs --execute-steps 1")
     try:
         seeds = seed_list(args.seeds)
     except ValueError as error:
@@ -178,7 +178,7 @@ def camera_size(args, policy, config) -> int:
 
 def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=None) -> dict:
     """Everything `eval.py` does; returns the results dict that was written to `--output`. `env` (tests):
-    an already compiled `BridgeEnv` to use instead of building one from `--image_size` / `--max_steps`.
+    an already compiled `BridgeEnv` to use instead of building one from `--image-size` / `--max-steps`.
     `policy` (benchmarks, tests): an already built `PolicyRuntime` to use instead of `--checkpoint`."""
     problems = argument_problems(args)  # a Namespace that did not come through parse_args (benchmarks, tests)
     if not args.compare and policy is None and args.policy == "model" and not args.checkpoint:  # or bring a policy

@@ -34,7 +34,7 @@ def episode_specs(task_ids: Sequence[int], episodes: int, seeds: Sequence[int], 
     """Every (task, episode, seed); episodes past the canonical 24 (random layouts) only with `random_layouts`."""
     if episodes > tasks_lib.NUM_CANONICAL_EPISODES and not random_layouts:
         raise ValueError(f"{episodes} episodes per task: SimplerEnv has {tasks_lib.NUM_CANONICAL_EPISODES} canonical "
-                         "layouts; pass random_layouts=True (eval.py --random_layouts) for random ones past them")
+                         "layouts; pass random_layouts=True (eval.py --random-layouts) for random ones past them")
     out = []
     for seed in seeds:
         for task in task_ids:

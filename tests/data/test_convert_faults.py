@@ -167,7 +167,7 @@ def test_an_unverified_jpeg_that_does_not_decode_is_named_by_frame(tmp_path):
     with pytest.raises(FrameStoreError) as error:
         list(pipeline.make_sample_dataset(config))
     message = str(error.value)
-    for words in ("frame 6 (episode 1, step 2", f"from {shard}, episode 1", "camera image_0", "--no_verify_images"):
+    for words in ("frame 6 (episode 1, step 2", f"from {shard}, episode 1", "camera image_0", "--no-verify-images"):
         assert words in message, (words, message)
 
 

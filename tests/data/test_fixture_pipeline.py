@@ -174,7 +174,7 @@ def test_batches_have_fixed_shapes_and_dtypes(fixture_store):
 
 def test_xlerobot_layout_three_cameras_one_anchored_non_square_12d_joint_actions(tmp_path):
     """The xLerobot layout at small size: an RLDS dataset of three cameras of 40 x 64 pixels and 12-d joint
-    states and actions, converted without BridgeData's standardisation (`--joint_actions`); samples of 28 x 56
+    states and actions, converted without BridgeData's standardisation (`--joint-actions`); samples of 28 x 56
     images, the first camera alone giving the anchor; every image is the stored JPEG decoded and resized
     (training's filter), every chunk the recorded actions of its steps, normalised; the batch has the shapes
     `batch_spec` promises."""

@@ -157,7 +157,7 @@ def test_256_images_become_224_batches(tmp_path):
 
 def test_cli_converts_and_reports(tmp_path, rlds_source_dir, capsys):
     code = convert.main(["--src", str(rlds_source_dir), "--dst", str(tmp_path / "cli"), "--workers", "1",
-                         "--splits", "val", "--no_progress"])
+                         "--splits", "val", "--no-progress"])
     assert code == 0
     assert "val: 25 episodes, 250 frames" in capsys.readouterr().out
     assert convert.main(["--src", str(tmp_path / "nowhere"), "--dst", str(tmp_path / "x")]) == 1

@@ -19,7 +19,7 @@ BATCH = 4  # conftest.BATCH: one episode of each task
 
 
 def _args(tmp_path, *extra):
-    return cli.parse_args(["--tasks", "all", "--episodes", "1", "--seeds", "0", "--no_progress",
+    return cli.parse_args(["--tasks", "all", "--episodes", "1", "--seeds", "0", "--no-progress",
                            "--output", str(tmp_path / "results.json"), *extra])
 
 
@@ -62,7 +62,7 @@ def test_random_policy_scores_near_zero(eval_env, tmp_path):
 
 def test_checkpoint_evaluates_end_to_end_and_json_equals_table(eval_env, tiny_checkpoint, tmp_path, expert_results):
     video_dir = tmp_path / "videos"
-    args = _args(tmp_path, "--checkpoint", str(tiny_checkpoint), "--video_dir", str(video_dir), "--label", "tiny")
+    args = _args(tmp_path, "--checkpoint", str(tiny_checkpoint), "--video-dir", str(video_dir), "--label", "tiny")
     results, text = _run(args, eval_env)
     written = json.loads((tmp_path / "results.json").read_text())
     summary = written["summary"]

@@ -1,6 +1,6 @@
 """eval.py's arguments and defaults (issue 23, case 6; issue 17, Defaults): every bad argument is named before
-anything is built; SimplerEnv's per-task step limits unless --max_steps is given; more than 24 episodes only with
---random_layouts; episodes made invalid by non-finite actions are counted in the printed table."""
+anything is built; SimplerEnv's per-task step limits unless --max-steps is given; more than 24 episodes only with
+--random-layouts; episodes made invalid by non-finite actions are counted in the printed table."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 
 from anchorvla_jax.evaluation import baselines, cli, rollout
 
-BASE = ["--policy", "expert", "--no_progress"]
+BASE = ["--policy", "expert", "--no-progress"]
 
 
 @pytest.mark.parametrize("arguments, named", [
@@ -20,10 +20,10 @@ BASE = ["--policy", "expert", "--no_progress"]
     (["--seeds", ","], "--seeds ',' names no seed"),
     (["--seeds", "0,x"], "--seeds '0,x': not comma-separated integers"),
     (["--seeds", "1,1"], "repeats a seed"),
-    (["--max_steps", "-5"], "--max_steps -5: must be a number >= 0"),
-    (["--batch_size", "-4"], "--batch_size -4: must be a number >= 0"),
-    (["--execute_steps", "0"], "--execute_steps 0"),
-    (["--episodes", "30"], "pass --random_layouts"),
+    (["--max-steps", "-5"], "--max-steps -5: must be a number >= 0"),
+    (["--batch-size", "-4"], "--batch-size -4: must be a number >= 0"),
+    (["--execute-steps", "0"], "--execute-steps 0"),
+    (["--episodes", "30"], "pass --random-layouts"),
     (["--tasks", "widowx_nothing"], "unknown task 'widowx_nothing'"),
     (["--tasks", ","], "names no task"),
     (["--checkpoint", "/no/such/run", "--policy", "model"], "--checkpoint /no/such/run does not exist"),
@@ -37,9 +37,9 @@ def test_each_bad_argument_is_named_before_anything_is_built(arguments, named, c
 
 def test_every_bad_argument_is_named_at_once(capsys):
     with pytest.raises(SystemExit):
-        cli.parse_args(BASE + ["--episodes", "0", "--seeds", ",", "--max_steps", "-1", "--batch_size", "-2"])
+        cli.parse_args(BASE + ["--episodes", "0", "--seeds", ",", "--max-steps", "-1", "--batch-size", "-2"])
     err = capsys.readouterr().err
-    assert all(name in err for name in ("--episodes 0", "--seeds ','", "--max_steps -1", "--batch_size -2")), err
+    assert all(name in err for name in ("--episodes 0", "--seeds ','", "--max-steps -1", "--batch-size -2")), err
 
 
 def test_a_namespace_built_elsewhere_is_checked_too():
@@ -60,11 +60,11 @@ def test_simplerenv_step_limits_by_default_and_random_layouts_on_request(monkeyp
         raise KeyboardInterrupt  # stop before anything is compiled
 
     monkeypatch.setattr(rollout, "make_env", make_env)
-    for arguments in ([], ["--max_steps", "0"], ["--max_steps", "120"]):
+    for arguments in ([], ["--max-steps", "0"], ["--max-steps", "120"]):
         with pytest.raises(KeyboardInterrupt):
             cli.run_evaluation(cli.parse_args(BASE + arguments), out=io.StringIO())
     assert built == [None, None, 120]  # None: the env's per-task limits, tasks.MAX_EPISODE_STEPS = 60/60/60/120
-    assert cli.parse_args(BASE + ["--episodes", "30", "--random_layouts"]).episodes == 30
+    assert cli.parse_args(BASE + ["--episodes", "30", "--random-layouts"]).episodes == 30
     with pytest.raises(ValueError, match="random_layouts"):
         rollout.episode_specs([0], 25, [0])
     specs = rollout.episode_specs([0], 25, [0], random_layouts=True)
@@ -81,7 +81,7 @@ def test_invalid_episodes_are_counted_in_the_printed_table(eval_env, tmp_path, m
     monkeypatch.setattr(cli, "build_policy", lambda args, env=None: _NonFiniteForTheFirstEnv())
     out = io.StringIO()
     results = cli.run_evaluation(cli.parse_args(["--policy", "random", "--episodes", "1", "--seeds", "0",
-                                                 "--no_progress", "--output", str(tmp_path / "r.json")]),
+                                                 "--no-progress", "--output", str(tmp_path / "r.json")]),
                                  out=out, env=eval_env)
     assert [e["invalid"] for e in results["episodes"]] == [True, False, False, False]
     text = out.getvalue()

@@ -122,7 +122,7 @@ def test_cached_anchor_embeddings_and_prefix_equal_the_full_pass(runtime, tiny_c
     assert float(jnp.abs(memories[0]["anchor_prefix"]["hidden"]).max()) > 0.1
     # eval.py's switch reaches the runtime.
     from anchorvla_jax.evaluation import cli
-    for flags, cached in (([], True), (["--no_anchor_cache"], False)):
+    for flags, cached in (([], True), (["--no-anchor-cache"], False)):
         built = cli.build_policy(cli.parse_args(["--checkpoint", str(tiny_checkpoint), *flags]))
         assert built.policy.caches_anchor is cached and built.policy.caches_prefix is cached
 

@@ -89,7 +89,7 @@ def test_train_then_eval_feed_the_model_transformers_ids(pretrained_run, eval_en
     assert [r["prompt_truncated"] for r in records] == [0, 0] and records[-1]["prompt_truncated_total"] == 0
     # the derived prompt length holds the longest Bridge (and SimplerEnv) instruction, rounded up to 16
     args = cli.parse_args(["--checkpoint", str(workdir), "--tasks", "all", "--episodes", "1", "--seeds", "0",
-                           "--no_progress", "--output", str(tmp_path / "results.json")])
+                           "--no-progress", "--output", str(tmp_path / "results.json")])
     policy = cli.build_policy(args)
     config = policy.config
     texts = FrameStore(pretrained_run["store"]).sample_instructions() + list(tasks.INSTRUCTIONS)
