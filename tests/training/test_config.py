@@ -15,7 +15,7 @@ from anchorvla_jax.training import config as config_lib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 CONFIGS = sorted(p for p in (ROOT / "configs").glob("*.py") if not p.name.startswith("_"))
-FULL_SIZE = [p for p in CONFIGS if p.name != "sim_tiny.py"]
+FULL_SIZE = [p for p in CONFIGS if not p.name.startswith("sim_")]  # the simulator's configs train on sim demos
 
 
 def parse(argv: list[str]):
