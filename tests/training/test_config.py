@@ -43,7 +43,7 @@ def test_the_expected_configs_exist():
 def test_config_loads_validates_and_documents_itself(path):
     config = parse(["--config", str(path)])
     policy = config_lib.validate(config)
-    if path in FULL_SIZE:  # sim_tiny.py (the embedded default) is the lead's and checked by its own tests
+    if path in FULL_SIZE:  # the sim_* configs train on simulated demos
         doc = path.read_text().split('"""')[1]
         assert f"--config configs/{path.name}" in doc, "the docstring gives the exact command"
         assert "Hardware:" in doc and "Run time" in doc and "Expected outcome:" in doc

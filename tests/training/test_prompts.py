@@ -16,7 +16,7 @@ from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import prompts as prompts_lib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-FULL_SIZE = sorted(p for p in (ROOT / "configs").glob("*.py") if p.name != "sim_tiny.py")
+FULL_SIZE = sorted(p for p in (ROOT / "configs").glob("*.py") if not p.name.startswith(("sim_", "_")))  # Qwen-sized
 
 
 def _config(**values):
