@@ -13,7 +13,6 @@ import ml_collections
 from anchorvla_jax.compile_cache import enable_compile_cache
 from anchorvla_jax.data import convert as convert_lib
 from anchorvla_jax.logs import quiet_library_logs
-from anchorvla_jax.sim import collect
 from anchorvla_jax.training import config as config_lib
 from anchorvla_jax.training import distributed, loop, setup
 from anchorvla_jax.training.plots import plot_curves
@@ -46,6 +45,9 @@ def prepare_sim_demos(c: ml_collections.ConfigDict) -> dict:
                         rlds_dir, settings_path.read_text().strip(), settings)
             version_dirs = []
         if not version_dirs:
+            # deferred: the simulator (MuJoCo, MJX) loads only for a run that collects demonstrations, not at the
+            # start-up of every train.py
+            from anchorvla_jax.sim import collect
 
             log.info("collecting %d expert demonstrations per task into %s", s.episodes_per_task, rlds_dir)
             args = ["--tasks", s.tasks, "--episodes", str(s.episodes_per_task), "--out", str(rlds_dir),
