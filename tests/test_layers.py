@@ -41,13 +41,15 @@ def _imports(path: pathlib.Path):
             names = [node.module] if node.module != "anchorvla_jax" else [f"anchorvla_jax.{a.name}" for a in node.names]
         else:
             continue
-        # A function-level import counts as marked when its own lines, or the comment just above its run of
+        # A function-level import counts as marked when its own lines, or the comment block just above its run of
         # import lines, say "deferred".
         first = node.lineno - 1
         while first > 0 and lines[first - 1].strip().startswith(("from ", "import ")):
             first -= 1
-        marked = any("deferred" in line for line in lines[node.lineno - 1:node.end_lineno])
-        marked |= first > 0 and lines[first - 1].strip().startswith("#") and "deferred" in lines[first - 1]
+        comment = first
+        while comment > 0 and lines[comment - 1].strip().startswith("#"):
+            comment -= 1
+        marked = any("deferred" in line for line in lines[comment:node.end_lineno])
         for name in names:
             if name.startswith("anchorvla_jax."):
                 yield node.lineno, name, id(node) in top, marked
