@@ -8,7 +8,10 @@
       params.safetensors    the parameters, one tensor per leaf named by its path ("vlm/visual/blocks/...")
 
 No optimizer state, data-iterator state or orbax metadata: the directory is the parameters (about 8.8 GB in
-float32 at full size) plus a few kilobytes, and any safetensors reader can open the weights.
+float32 at full size, half that with `--dtype bfloat16`) plus a few kilobytes, and any safetensors reader can open
+the weights. A bfloat16 export is read back into the model's parameter dtype (float32): exact for every weight that
+the model casts to its bfloat16 compute dtype anyway (the matmuls'), rounded for the few it keeps in float32 (norm
+scales, biases added in float32).
 """
 
 from __future__ import annotations
@@ -41,14 +44,27 @@ class ExportFormatError(ValueError):
     """The directory is not a policy export (or one of another format version), or its files disagree."""
 
 
-def flatten_params(params) -> dict[str, np.ndarray]:
-    """{"vlm/visual/...": host array} (the names checkpoints and converters use)."""
+EXPORT_DTYPES = ("float32", "bfloat16")
+
+
+def flatten_params(params, dtype: str | None = None) -> dict[str, np.ndarray]:
+    """{"vlm/visual/...": host array} (the names checkpoints and converters use); floating leaves cast to `dtype`
+    when given."""
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-    return {param_name(path): np.asarray(jax.device_get(leaf)) for path, leaf in leaves}
+
+    def host(leaf):
+        if dtype is not None and jnp.issubdtype(leaf.dtype, jnp.floating):
+            leaf = jnp.asarray(leaf).astype(dtype)
+        return np.asarray(jax.device_get(leaf))
+
+    return {param_name(path): host(leaf) for path, leaf in leaves}
 
 
-def export_policy(bundle: PolicyBundle, directory) -> pathlib.Path:
-    """Writes `bundle` as a policy directory (into a temporary sibling first, renamed when complete)."""
+def export_policy(bundle: PolicyBundle, directory, dtype: str | None = None) -> pathlib.Path:
+    """Writes `bundle` as a policy directory (into a temporary sibling first, renamed when complete); `dtype`
+    ("float32" or "bfloat16") casts the floating parameters, None keeps the trained dtype."""
+    if dtype is not None and dtype not in EXPORT_DTYPES:
+        raise ValueError(f"export dtype {dtype!r}: one of {EXPORT_DTYPES} (or None, the parameters' own)")
     from safetensors.numpy import save_file
 
     directory = pathlib.Path(directory).absolute()
@@ -64,7 +80,7 @@ def export_policy(bundle: PolicyBundle, directory) -> pathlib.Path:
         "cameras": list(bundle.experiment_config.data.cameras), "image_size": {"height": height, "width": width},
         "action_dim": policy_config.head.action_dim, "action_horizon": policy_config.head.horizon,
         "state_dim": policy_config.fusion.state_dim, "model_fingerprint": _fingerprint(bundle.experiment_config),
-        "tokenizer": _tokenizer(bundle).identity(),
+        "tokenizer": _tokenizer(bundle).identity(), "param_dtype": dtype or "as trained",
     }
     (partial / FILES["meta"]).write_text(json.dumps(meta, indent=2))
     (partial / FILES["config"]).write_text(json.dumps(config_lib.to_jsonable(bundle.experiment_config), indent=2))
@@ -76,7 +92,7 @@ def export_policy(bundle: PolicyBundle, directory) -> pathlib.Path:
     else:
         (tokenizer_dir / "byte_tokenizer.json").write_text(json.dumps({"kind": "byte", "special_tokens": "config.json "
                                                                        "model.vlm (the Qwen2.5-VL preset's ids)"}))
-    save_file(flatten_params(bundle.params), str(partial / FILES["params"]), metadata={"format": FORMAT})
+    save_file(flatten_params(bundle.params, dtype), str(partial / FILES["params"]), metadata={"format": FORMAT})
     if directory.exists():
         directory.rmdir()
     partial.rename(directory)
@@ -115,16 +131,25 @@ def load_exported(directory) -> PolicyBundle:
     names = [param_name(path) for path, _ in leaves]
     absent = [n for n in names if n not in tensors]
     unexpected = sorted(set(tensors) - set(names))
+    cast = meta.get("param_dtype", "as trained") != "as trained"  # floating leaves written in another dtype
+
+    def fits(tensor, leaf) -> bool:
+        if tensor.shape != leaf.shape:
+            return False
+        if cast and jnp.issubdtype(leaf.dtype, jnp.floating):
+            return str(tensor.dtype) == meta["param_dtype"]
+        return tensor.dtype == leaf.dtype
+
     shaped = [f"{n}: {tensors[n].shape} {tensors[n].dtype} != {leaf.shape} {leaf.dtype}"
-              for n, (_, leaf) in zip(names, leaves)
-              if n in tensors and (tensors[n].shape != leaf.shape or tensors[n].dtype != leaf.dtype)]
+              for n, (_, leaf) in zip(names, leaves) if n in tensors and not fits(tensors[n], leaf)]
     if absent or unexpected or shaped:
         lines = [f"missing: {n}" for n in absent[:10]] + [f"unexpected: {n}" for n in unexpected[:10]] + shaped[:10]
         raise ExportFormatError(f"{directory / FILES['params']} does not fit the model of config.json "
                                 f"({len(absent)} missing, {len(unexpected)} unexpected, {len(shaped)} mis-shaped):\n  "
                                 + "\n  ".join(lines))
     # On the default device, uncommitted (as freshly computed parameters are): the same executable serves both.
-    params = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(tensors[n]) for n in names])
+    params = jax.tree_util.tree_unflatten(
+        treedef, [jnp.asarray(tensors[n]).astype(leaf.dtype) for n, (_, leaf) in zip(names, leaves)])
     return PolicyBundle(experiment_config, params, statistics, str(directory),
                         _exported_tokenizer(directory, experiment_config, meta))
 
@@ -153,10 +178,13 @@ def main(argv=None) -> int:
     parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     parser.add_argument("--dataset-name", default=None, help="whose normalisation statistics the policy keeps")
     parser.add_argument("--out", required=True, help="the new policy directory")
+    parser.add_argument("--dtype", choices=EXPORT_DTYPES, default=None,
+                        help="write the floating parameters in this dtype (default: as trained, float32); "
+                             "bfloat16 halves the directory")
     args = parser.parse_args(argv)
     quiet_library_logs(pathlib.Path(args.out).absolute().parent / f"{pathlib.Path(args.out).name}.export.log")
     bundle = load_training_checkpoint(args.checkpoint, args.step, args.dataset_name)
-    path = export_policy(bundle, args.out)
+    path = export_policy(bundle, args.out, args.dtype)
     print(f"exported {bundle.source} to {path}")
     return 0
 

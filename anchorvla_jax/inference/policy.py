@@ -127,10 +127,11 @@ class Policy:
 
         return cls(export.load_exported(directory), options)
 
-    def export(self, directory) -> Any:
-        """Writes the portable policy directory that `from_pretrained` reads; returns its path."""
+    def export(self, directory, dtype: str | None = None) -> Any:
+        """Writes the portable policy directory that `from_pretrained` reads (floating parameters in `dtype`,
+        "bfloat16" for half the size; default: as trained); returns its path."""
 
-        return export.export_policy(self.bundle, directory)
+        return export.export_policy(self.bundle, directory, dtype)
 
     # -- what the policy expects --------------------------------------------------------------------
     @property

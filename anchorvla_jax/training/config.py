@@ -144,7 +144,8 @@ def base_config() -> ml_collections.ConfigDict:
     d.num_threads = 8  # decode threads per loader process
     d.image_backend = "pil"  # pil, or opencv: about 1.8x the decode + resize throughput (docs/benchmarks.md)
     d.worker_count = 0  # grain worker processes; 0: load in the training process
-    d.prefetch_batches = 4  # host batches prepared ahead of the train step
+    # Host batches prepared ahead of the train step; >= num_threads (grain keeps at most this many threads busy).
+    d.prefetch_batches = 8
     # Simulated demonstrations made on the fly (the embedded default): collected with the scripted
     # expert into `out_dir` if absent, converted to a frame store, and added to the mixture. backend: the
     # simulator's physics, "auto" (MuJoCo's C engine on a CPU host, else MJX), "mujoco" or "mjx" (sim.env).

@@ -79,3 +79,25 @@ def test_a_damaged_export_is_refused_with_the_reason(robot_policy, tmp_path):
     (directory / "normalization.json").unlink()
     with pytest.raises(export.ExportFormatError, match="lacks \\['normalization.json'\\]"):
         export.load_exported(directory)
+
+
+def test_a_bfloat16_export_reads_back_as_the_rounded_parameters(robot_policy, tmp_path):
+    import ml_dtypes
+
+    full = robot_policy.export(tmp_path / "float32")
+    half = robot_policy.export(tmp_path / "bfloat16", dtype="bfloat16")
+    assert json.loads((half / "policy.json").read_text())["param_dtype"] == "bfloat16"
+    ratio = (half / "params.safetensors").stat().st_size / (full / "params.safetensors").stat().st_size
+    assert 0.49 < ratio < 0.52, ratio
+    trained = export.flatten_params(robot_policy.bundle.params)
+    loaded = export.flatten_params(export.load_exported(half).params)
+    assert loaded.keys() == trained.keys()
+    changed = 0
+    for name, value in trained.items():
+        assert loaded[name].dtype == value.dtype, name  # read back into the model's dtype
+        expected = value.astype(ml_dtypes.bfloat16).astype(value.dtype) if value.dtype.kind == "f" else value
+        np.testing.assert_array_equal(loaded[name], expected, err_msg=name)
+        changed += int(not np.array_equal(expected, value))
+    assert changed > 0  # the rounding happened (float32 values that bfloat16 cannot hold)
+    with pytest.raises(ValueError, match="export dtype 'int8'"):
+        robot_policy.export(tmp_path / "int8", dtype="int8")
