@@ -193,6 +193,9 @@ def attention(
     if impl in ("auto", "flash"):
         if fused_attention_available(query.dtype) and mask is None:
             try:
+                if impl == "flash":
+                    return padded_self_attention(query, key, value, is_causal=is_causal, scale=scale,
+                                                 key_value_seq_lengths=key_value_seq_lengths, implementation="cudnn")
                 return jax.nn.dot_product_attention(
                     query, key, value, is_causal=is_causal, scale=scale, key_value_seq_lengths=key_value_seq_lengths,
                     implementation="cudnn"
@@ -211,6 +214,31 @@ def attention(
 
 
 ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "auto", "flash")
+
+# Self-attention lengths are padded to a multiple of this for the fused kernel: cuDNN's fused backward refused the
+# spatial encoder's 513 tokens (2 x 256 patches + the scale token) on the H200 (docs/benchmarks.md, 2026-12-24).
+FUSED_LENGTH_MULTIPLE = 64
+
+
+def padded_self_attention(query, key, value, *, is_causal: bool = False, scale: float | None = None,
+                          key_value_seq_lengths: jax.Array | None = None, implementation: str = "cudnn",
+                          multiple: int = FUSED_LENGTH_MULTIPLE) -> jax.Array:
+    """Self-attention (q_len == kv_len) with the length padded at the end to a multiple of `multiple`: the padded
+    keys are masked by key lengths (the real length, or the caller's shorter ones), the padded queries' rows are
+    dropped, so outputs and gradients are those of the unpadded call. Other shapes pass through unchanged."""
+    length = query.shape[1]
+    pad = -length % multiple
+    if pad == 0 or key.shape[1] != length:
+        return jax.nn.dot_product_attention(query, key, value, is_causal=is_causal, scale=scale,
+                                            key_value_seq_lengths=key_value_seq_lengths, implementation=implementation)
+    widths = ((0, 0), (0, pad), (0, 0), (0, 0))
+    lengths = jnp.full((query.shape[0],), length, jnp.int32)
+    if key_value_seq_lengths is not None:
+        lengths = jnp.minimum(lengths, key_value_seq_lengths.astype(jnp.int32))
+    out = jax.nn.dot_product_attention(jnp.pad(query, widths), jnp.pad(key, widths), jnp.pad(value, widths),
+                                       is_causal=is_causal, scale=scale, key_value_seq_lengths=lengths,
+                                       implementation=implementation)
+    return out[:, :length]
 
 
 _WARNED: set[str] = set()
