@@ -25,7 +25,8 @@ on CPU hosts, MJX on accelerators: --backend).
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = ArgumentParser(description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="experiment config file (configs/*.py); optional: the checkpoint holds its config")
-    p.add_argument("--checkpoint", help="a training workdir, its checkpoints/ dir or a checkpoints/<step>/ dir")
+    p.add_argument("--checkpoint", help="a training workdir, its checkpoints/ dir or a checkpoints/<step>/ dir, or "
+                                        "a policy directory written by `python -m anchorvla_jax.inference.export`")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     p.add_argument("--policy", choices=("model", "expert", "random"), default="model")
     p.add_argument("--tasks", default="all", help="'all' or comma-separated task names (widowx_...)")
@@ -120,6 +121,11 @@ def argument_problems(args: argparse.Namespace) -> list[str]:
         path = getattr(args, name)
         if path and not pathlib.Path(path).exists():
             problems.append(f"--{name} {path} does not exist")
+    if is_policy_export(args.checkpoint):
+        for name in ("step", "tokenizer"):
+            if getattr(args, name) is not None:
+                problems.append(f"--{name} with --checkpoint {args.checkpoint}, a policy export: an export holds one "
+                                "step and its own tokenizer")
     if args.output and pathlib.Path(args.output).is_dir():
         problems.append(f"--output {args.output} is a directory; give the results file's path (e.g. results.json)")
     return problems
@@ -161,7 +167,14 @@ def build_policy(args, env=None):
         dataset_name=args.dataset_name, cache_anchor_embeddings=not args.no_anchor_cache,
         cache_anchor_prefix=not args.no_anchor_cache,
     )
+    if is_policy_export(args.checkpoint):
+        return PolicyRuntime.from_pretrained(args.checkpoint, options)
     return PolicyRuntime.from_checkpoint(args.checkpoint, options, step=args.step, tokenizer=args.tokenizer)
+
+
+def is_policy_export(path) -> bool:
+    """A directory `inference.export` wrote (its policy.json), not a training run."""
+    return bool(path) and (pathlib.Path(path) / "policy.json").is_file()
 
 
 def camera_size(args, policy, config) -> int:

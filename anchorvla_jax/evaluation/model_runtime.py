@@ -52,6 +52,11 @@ class PolicyRuntime(LatencyMixin):
                         overrides: dict | None = None, tokenizer: str | None = None) -> "PolicyRuntime":
         return cls(Policy.from_checkpoint(path, options, step=step, overrides=overrides, tokenizer=tokenizer))
 
+    @classmethod
+    def from_pretrained(cls, directory, options: PolicyOptions = PolicyOptions()) -> "PolicyRuntime":
+        """A portable policy directory (`python -m anchorvla_jax.inference.export`)."""
+        return cls(Policy.from_pretrained(directory, options))
+
     @property
     def config(self):
         return self.policy.config

@@ -183,3 +183,22 @@ def test_action_conventions_invert_the_demonstration_writer():
     normed = stats_lib.normalize(jnp.asarray(x), stats, "bounds_q99", xp=jnp)
     np.testing.assert_allclose(np.asarray(stats_lib.unnormalize(normed, stats, "bounds_q99", xp=jnp)), x, atol=1e-6)
     np.testing.assert_allclose(np.asarray(normed), stats_lib.normalize(x, stats, "bounds_q99"))  # one formula
+
+
+def test_eval_takes_a_policy_export_as_its_checkpoint(runtime, tiny_checkpoint, tmp_path, capsys):
+    """`eval.py --checkpoint <export dir>`: the exported policy acts as the training checkpoint does; --step and
+    --tokenizer, which an export cannot honour, are refused."""
+    from anchorvla_jax.evaluation import cli
+    from anchorvla_jax.inference.policy import Policy
+
+    directory = Policy.from_checkpoint(tiny_checkpoint).export(tmp_path / "export")
+    exported = cli.build_policy(cli.parse_args(["--checkpoint", str(directory)]))
+    assert exported.describe()["checkpoint"] == str(directory)
+    keys = _keys(2, 3)
+    obs = _observation(2, seed=5)
+    got = exported.act_with_chunk(obs, exported.initial_memory(np.array([0, 3]), keys))[2]
+    want = runtime.act_with_chunk(obs, runtime.initial_memory(np.array([0, 3]), keys))[2]
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    with pytest.raises(SystemExit):
+        cli.parse_args(["--checkpoint", str(directory), "--step", "3"])
+    assert "--step with --checkpoint" in capsys.readouterr().err
