@@ -142,13 +142,17 @@ def main(argv=None):
     parser.add_argument("--max-batches", type=int, default=1000, help="give up after this many batches")
     parser.add_argument("--backend", choices=("auto",) + sim.BACKENDS, default="auto",
                         help="physics: MuJoCo's C engine or MJX (auto: the C engine on a CPU host, else MJX)")
+    parser.add_argument("--occlusion", choices=sim.OCCLUSIONS, default="none",
+                        help="record the occlusion-stress tasks: 'target' hides the target from every frame after "
+                             "the first (eval.py --occlusion); the expert reads state and acts the same")
     args = parser.parse_args(argv)
     from tqdm import tqdm
 
     names = tasks.TASK_NAMES if args.tasks == "all" else tuple(t.strip() for t in args.tasks.split(","))
     task_list = [tasks.task_id(n) for n in names]
     env = env_lib.BridgeEnv(env_lib.BridgeEnvConfig(render=True, image_width=args.image_size,
-                                                    image_height=args.image_size, backend=args.backend))
+                                                    image_height=args.image_size, backend=args.backend,
+                                                    occlusion=args.occlusion))
     wanted = {t: args.episodes for t in task_list}
     episodes: list[dict] = []
     report = new_report()

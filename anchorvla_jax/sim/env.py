@@ -94,6 +94,11 @@ class BridgeEnvConfig:
     # C engine only: integrate force-clamped actuators as MJX-JAX does (`mujoco_env.MjxClampedDamping`), so that both
     # backends follow the same trajectories; False: MuJoCo's own C semantics.
     mjx_clamped_damping: bool = True
+    # The occlusion stress (issue 19; `sim.OCCLUSIONS`): "none", or "target": from step `occlusion_start_step` on,
+    # the camera frames lack the task's target (`sim.visual`); physics, controller and success rules are unchanged.
+    # The default 1 keeps only the reset frame, the policy's anchor, whole.
+    occlusion: str = "none"
+    occlusion_start_step: int = 1
 
     @property
     def n_substeps(self) -> int:
@@ -133,6 +138,23 @@ def default_render_fn(mj_model: mujoco.MjModel, width: int, height: int) -> Rend
     return visual.make_render_fn(mj_model, width, height)
 
 
+def occluded_render_fn(config: BridgeEnvConfig, mj_model: mujoco.MjModel, render_fn: Optional[RenderFn]):
+    """The render function (geom_xpos, geom_xmat, task, hide_target) -> rgb of `config.occlusion`
+    (`visual.make_occluded_render_fn`), or None when the env shows the tasks unoccluded or renders nothing."""
+    if config.occlusion not in sim.OCCLUSIONS:
+        raise ValueError(f"occlusion must be one of {sim.OCCLUSIONS}, got {config.occlusion!r}")
+    if config.occlusion_start_step < 0:
+        raise ValueError(f"occlusion_start_step must be >= 0, got {config.occlusion_start_step}")
+    if config.occlusion == "none" or not config.render:
+        return None
+    if render_fn is not None:
+        raise ValueError(f"occlusion {config.occlusion!r} draws with the default renderer (`sim.visual`), not a "
+                         "render_fn of the caller's")
+    from anchorvla_jax.sim import visual  # deferred, as in default_render_fn
+
+    return visual.make_occluded_render_fn(mj_model, config.image_width, config.image_height)
+
+
 def backend_class(name: str) -> type:
     if resolve_backend(name) == "mjx":
         return MjxBridgeEnv
@@ -170,6 +192,7 @@ class BridgeEnv:
         self._render_fn = render_fn
         if config.render and render_fn is None:
             self._render_fn = default_render_fn(self.mj_model, config.image_width, config.image_height)
+        self._occluded_render_fn = occluded_render_fn(config, self.mj_model, render_fn)
 
     # -- properties in Playground's style ------------------------------------------------------------
     @property
@@ -337,8 +360,17 @@ class BridgeEnv:
         return jax.tree.map(lambda new, old: jnp.where(state.done, old, new), new_state,
                             state.replace(obs={"state": state.obs["state"]}))
 
+    def _render_images(self, geom_xpos, geom_xmat, task_ids, steps):
+        """The camera images (B, H, W, 3) of a batch whose episodes are at `steps` (info["step"]); under
+        `config.occlusion`, those from `config.occlusion_start_step` on hide what it names."""
+        if self._occluded_render_fn is None:
+            return jax.vmap(self._render_fn)(geom_xpos, geom_xmat, task_ids)
+        hide = jnp.asarray(steps) >= self.config.occlusion_start_step
+        return jax.vmap(self._occluded_render_fn)(geom_xpos, geom_xmat, task_ids, hide)
+
     def _render_batch(self, state):
-        return jax.vmap(self._render_fn)(state.data.geom_xpos, state.data.geom_xmat, state.info["task_id"])
+        return self._render_images(state.data.geom_xpos, state.data.geom_xmat, state.info["task_id"],
+                                   state.info["step"])
 
     def _with_image(self, new: EnvState, old: Optional[EnvState] = None) -> EnvState:
         """`new` with its camera image (when rendering); envs that were already done keep `old`'s image."""

@@ -224,8 +224,8 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
     def _update_batch_impl(self, core, control, data, invalid):
         return jax.vmap(self._episode_update)(core, control, data, invalid)
 
-    def _images_impl(self, geom_xpos, geom_xmat, task_ids, old_image, keep_old):
-        image = jax.vmap(self._render_fn)(geom_xpos, geom_xmat, task_ids)
+    def _images_impl(self, geom_xpos, geom_xmat, task_ids, steps, old_image, keep_old):
+        image = self._render_images(geom_xpos, geom_xmat, task_ids, steps)
         return jnp.where(keep_old[:, None, None, None], old_image, image)
 
     def _attach_image(self, new: env_lib.EnvState, old: Optional[env_lib.EnvState] = None) -> env_lib.EnvState:
@@ -239,7 +239,7 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
             old_image, keep_old = jnp.zeros(shape, jnp.uint8), jnp.zeros(len(task_ids), bool)
         else:
             old_image, keep_old = old.obs["image"], old.done
-        image = self._images(data.geom_xpos, data.geom_xmat, task_ids, old_image, keep_old)
+        image = self._images(data.geom_xpos, data.geom_xmat, task_ids, new.info["step"], old_image, keep_old)
         return new.replace(obs={**new.obs, "image": image})
 
     def contact_summary(self, data: HostData, task):

@@ -27,6 +27,12 @@ Robot and objects are drawn as primitives fitted to SimplerEnv's meshes (the lin
 A drawn primitive moves with one MuJoCo geom of its body (its "anchor"): its pose is that geom's pose
 (`geom_xpos`, `geom_xmat`) composed with a fixed offset computed on the host, and its segmentation id is
 the anchor's geom id, so `scene_index(...).robot_geoms` and the objects' geom ids keep their meaning.
+
+Occlusion stress (`BridgeEnvConfig.occlusion = "target"`, issue 19): `render_frame(..., hide_target=True)` draws
+the frame without the task's target, as if it had been taken away: the towel, plate or yellow cube is left out of
+the ray caster's scene (the photo behind it has no objects, so the table shows through), and the sink scene's
+basket, which is part of the photo, is painted out of the photo (`photo_without_target`). The env hides it from
+its second frame on, so that only the first frame (the anchor) shows where the target is.
 """
 
 from __future__ import annotations
@@ -219,7 +225,7 @@ def scene_lighting(scene_name: str) -> render.Lighting:
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["anchor_geom", "local_pos", "local_rot", "visible", "sizes", "rgb", "cameras", "lighting",
-                 "hidden_pos", "backgrounds"],
+                 "hidden_pos", "backgrounds", "target_slot", "backgrounds_without_target"],
     meta_fields=["geom_types", "type_slices"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -234,6 +240,10 @@ class VisualScene:
     cameras, lighting: render.Camera / render.Lighting with a leading axis of 2.
     hidden_pos: (2, 3) a point 1 m behind each scene's camera, where no camera ray can reach.
     backgrounds: (2, H, W, 3) uint8 photos resized to the frame.
+    target_slot: (4, P) bool the slots that draw the task's target (none in the sink scene: its basket is photo).
+    backgrounds_without_target: (2, H, W, 3) uint8 the photos with the targets they show painted out (the sink's
+      basket, `photo_without_target`; the flat photo shows none), or `backgrounds` itself when the scene was built
+      without `occlusion`.
     geom_types, type_slices: static slot layout (render.Scene's).
     """
 
@@ -247,6 +257,8 @@ class VisualScene:
     lighting: render.Lighting
     hidden_pos: jax.Array
     backgrounds: jax.Array
+    target_slot: jax.Array
+    backgrounds_without_target: jax.Array
     geom_types: tuple = ()
     type_slices: tuple = ()
 
@@ -335,9 +347,12 @@ def simpler_env_camera(mj_model: mujoco.MjModel, scene_name: str, width: int, he
 
 
 def build_visual_scene(mj_model: mujoco.MjModel, width: int = 224, height: int = 224,
-                       resize_filter: str | None = None, resize_backend: str | None = None) -> VisualScene:
+                       resize_filter: str | None = None, resize_backend: str | None = None,
+                       occlusion: bool = False) -> VisualScene:
     """Everything `render_frame` needs, computed once on the host. resize_filter / resize_backend: the
-    policy's resize of the photo (None: the training pipeline's defaults, PIL box)."""
+    policy's resize of the photo (None: the training pipeline's defaults, PIL box). occlusion: also the photos
+    without their targets (`render_frame(..., hide_target=...)`; painting the basket out takes ~1 s, once per
+    process)."""
     anchors = _anchor_geoms(mj_model)
     per_task = [task_shapes(t) for t in range(tasks.NUM_TASKS)]
     geom_types, type_slices, assignments = _slot_layout(per_task)
@@ -348,6 +363,7 @@ def build_visual_scene(mj_model: mujoco.MjModel, width: int = 224, height: int =
     visible = np.zeros((tasks.NUM_TASKS, num_slots), bool)
     sizes = np.full((tasks.NUM_TASKS, num_slots, 3), 0.01, np.float32)
     rgb = np.zeros((tasks.NUM_TASKS, num_slots, 3), np.float32)
+    target_slot = np.zeros((tasks.NUM_TASKS, num_slots), bool)
     for task, (shapes, slots) in enumerate(zip(per_task, assignments)):
         for shape, slot in zip(shapes, slots):
             if shape.body not in anchors:
@@ -361,16 +377,22 @@ def build_visual_scene(mj_model: mujoco.MjModel, width: int = 224, height: int =
             visible[task, slot] = True
             sizes[task, slot] = shape.size
             rgb[task, slot] = shape.rgb
+            target_slot[task, slot] = shape.body == scene.TARGET_OBJECTS[task].name
     cameras = [simpler_env_camera(mj_model, name, width, height) for name in SCENES]
     stack = lambda *trees: jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
     hidden_pos = np.stack([np.asarray(c.position) + np.asarray(c.rotation)[:, 2] for c in cameras])
     backgrounds = np.stack([resize_photo(load_photo(name), width, height, resize_filter, resize_backend)
                             for name in SCENES])
+    without_target = backgrounds
+    if occlusion:
+        without_target = np.stack([resize_photo(photo_without_target(name), width, height, resize_filter,
+                                                resize_backend) for name in SCENES])
     return VisualScene(
         anchor_geom=jnp.asarray(anchor_geom), local_pos=jnp.asarray(local_pos), local_rot=jnp.asarray(local_rot),
         visible=jnp.asarray(visible), sizes=jnp.asarray(sizes), rgb=jnp.asarray(rgb),
         cameras=stack(*cameras), lighting=stack(*[scene_lighting(name) for name in SCENES]),
         hidden_pos=jnp.asarray(hidden_pos, jnp.float32), backgrounds=jnp.asarray(backgrounds),
+        target_slot=jnp.asarray(target_slot), backgrounds_without_target=jnp.asarray(without_target),
         geom_types=geom_types, type_slices=type_slices)
 
 
@@ -385,9 +407,12 @@ def scene_of_task(task) -> jax.Array:
     return (jnp.asarray(task) == tasks.EGGPLANT).astype(jnp.int32)
 
 
-def render_frame(visual_scene: VisualScene, geom_xpos: jax.Array, geom_xmat: jax.Array, task) -> Frame:
+def render_frame(visual_scene: VisualScene, geom_xpos: jax.Array, geom_xmat: jax.Array, task,
+                 hide_target=None) -> Frame:
     """One env's composited frame. geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3) or (ngeom, 9) from mjx.Data;
-    task: a (traced) int. Pure: jit it, vmap it over a batch."""
+    task: a (traced) int. hide_target: None, or a (traced) bool: whether the frame leaves the task's target out
+    (the occlusion stress, module doc; the scene must be built with `occlusion=True` for the sink's basket to go).
+    Pure: jit it, vmap it over a batch."""
     vs = visual_scene
     task = jnp.asarray(task, jnp.int32)
     which = scene_of_task(task)
@@ -399,7 +424,13 @@ def render_frame(visual_scene: VisualScene, geom_xpos: jax.Array, geom_xmat: jax
     highest = jax.lax.Precision.HIGHEST  # tiny products; keeps TF32 from moving silhouettes on GPU
     shape_pos = anchor_pos + jnp.einsum("pij,pj->pi", anchor_rot, vs.local_pos[task], precision=highest)
     shape_rot = jnp.einsum("pij,pjk->pik", anchor_rot, vs.local_rot[task], precision=highest)
-    shape_pos = jnp.where(vs.visible[task][:, None], shape_pos, vs.hidden_pos[which])
+    visible = vs.visible[task]
+    background = vs.backgrounds[which]
+    if hide_target is not None:
+        hide_target = jnp.asarray(hide_target, bool)
+        visible = visible & ~(hide_target & vs.target_slot[task])
+        background = jnp.where(hide_target, vs.backgrounds_without_target[which], background)
+    shape_pos = jnp.where(visible[:, None], shape_pos, vs.hidden_pos[which])
     num_slots = len(vs.geom_types)
     render_scene = render.Scene(
         geom_ids=jnp.arange(num_slots, dtype=jnp.int32), geom_types=jnp.asarray(vs.geom_types, jnp.int32),
@@ -407,7 +438,7 @@ def render_frame(visual_scene: VisualScene, geom_xpos: jax.Array, geom_xmat: jax
         background_rgb=jnp.zeros(3, jnp.float32), type_slices=vs.type_slices)
     out = render.render(render_scene, pick(vs.cameras), shape_pos, shape_rot)
     drawn = out.segmentation >= 0
-    rgb = jnp.where(drawn[..., None], out.rgb, vs.backgrounds[which])
+    rgb = jnp.where(drawn[..., None], out.rgb, background)
     segmentation = jnp.where(drawn, anchor[jnp.maximum(out.segmentation, 0)], -1)
     return Frame(rgb=rgb, segmentation=segmentation, depth=out.depth)
 
@@ -420,3 +451,95 @@ def make_render_fn(mj_model: mujoco.MjModel, width: int, height: int):
         return render_frame(visual_scene, geom_xpos, geom_xmat, task).rgb
 
     return render_fn
+
+
+def make_occluded_render_fn(mj_model: mujoco.MjModel, width: int, height: int):
+    """The occlusion-stress env's render function (geom_xpos, geom_xmat, task, hide_target) -> composited uint8
+    RGB: `make_render_fn`'s frame, without the task's target where `hide_target` (a traced bool)."""
+    visual_scene = build_visual_scene(mj_model, width, height, occlusion=True)
+
+    def render_fn(geom_xpos, geom_xmat, task, hide_target):
+        return render_frame(visual_scene, geom_xpos, geom_xmat, task, hide_target).rgb
+
+    return render_fn
+
+
+# ------------------------------------------------------------------------------------------------------
+# The photos without their targets (occlusion stress).
+# ------------------------------------------------------------------------------------------------------
+
+# The sink photo's yellow basket: pixels whose colour is its pale yellow (R - B and G - B above these, R above
+# BASKET_MIN_RED, in 0..255). The table's wood passes too, in smaller separate patches: the basket is the largest
+# connected patch. Its convex hull, grown by BASKET_MARGIN_PX (its blurred rim), is painted out.
+BASKET_MIN_RED_MINUS_BLUE = 45
+BASKET_MIN_GREEN_MINUS_BLUE = 35
+BASKET_MIN_RED = 150
+BASKET_MARGIN_PX = 6
+INPAINT_SMOOTHING_PASSES = 50
+
+
+def basket_coloured(photo: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of `photo` (H, W, 3) uint8 in the basket's pale yellow (rule above)."""
+    rgb = np.asarray(photo, np.int32)
+    red, green, blue = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return ((red - blue > BASKET_MIN_RED_MINUS_BLUE) & (green - blue > BASKET_MIN_GREEN_MINUS_BLUE)
+            & (red > BASKET_MIN_RED))
+
+
+def basket_region(photo: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the sink photo's basket (rule above), the region `photo_without_target` paints."""
+    from PIL import Image, ImageDraw  # host-only, like scipy's image tools
+    from scipy import ndimage, spatial
+
+    rgb = np.asarray(photo)
+    yellow = basket_coloured(rgb)
+    labels, count = ndimage.label(yellow)
+    if count == 0:
+        raise ValueError("no basket-coloured pixels in the sink photo")
+    sizes = ndimage.sum(yellow, labels, range(1, count + 1))
+    rows, cols = np.nonzero(labels == int(np.argmax(sizes)) + 1)
+    points = np.stack([cols, rows], axis=1).astype(np.float64)
+    hull = points[spatial.ConvexHull(points).vertices]
+    mask = Image.new("L", (rgb.shape[1], rgb.shape[0]), 0)
+    ImageDraw.Draw(mask).polygon([tuple(p) for p in hull], fill=1)
+    return ndimage.binary_dilation(np.asarray(mask) > 0, iterations=BASKET_MARGIN_PX)
+
+
+def inpaint(photo: np.ndarray, hole: np.ndarray) -> np.ndarray:
+    """`photo` (H, W, 3) uint8 with the `hole` (H, W) bool filled from its border inwards: each ring the mean of
+    its already known 3x3 neighbours, then INPAINT_SMOOTHING_PASSES 5x5 box blurs inside the hole (a smooth,
+    texture-free surface of the surrounding colours)."""
+    from scipy import ndimage
+
+    out = np.asarray(photo, np.float32).copy()
+    known = ~hole
+    while not known.all():
+        weight = ndimage.uniform_filter(known.astype(np.float32), 3)
+        front = ~known & (weight > 0)
+        if not front.any():
+            raise ValueError("the hole covers the whole photo")
+        for c in range(3):
+            total = ndimage.uniform_filter(out[..., c] * known, 3)
+            out[..., c][front] = total[front] / weight[front]
+        known = known | front
+    for _ in range(INPAINT_SMOOTHING_PASSES):
+        for c in range(3):
+            blurred = ndimage.uniform_filter(out[..., c], 5)
+            out[..., c][hole] = blurred[hole]
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=None)
+def _photo_without_target(scene_name: str) -> np.ndarray:
+    photo = load_photo(scene_name)
+    if scene_name == "sink":
+        photo = inpaint(photo, basket_region(photo))
+    photo.setflags(write=False)
+    return photo
+
+
+def photo_without_target(scene_name: str) -> np.ndarray:
+    """SimplerEnv's 640x480 photo of `scene_name` without the target it shows: the sink's basket painted out
+    (`basket_region`, `inpaint`); the flat table's photo shows no object and is returned as it is. Read-only,
+    computed once per process."""
+    return _photo_without_target(scene_name)
