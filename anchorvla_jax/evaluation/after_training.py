@@ -33,16 +33,18 @@ def evaluate_run(c: ml_collections.ConfigDict, summary: dict) -> dict:
 
 def evaluate_final_checkpoint(c: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
     """The run's latest checkpoint closed-loop on canonical episodes 0..train.eval_episodes-1 of every task x
-    train.eval_seeds, in the simulator the demonstrations came from (sim_demos' camera size and backend). Prints
+    train.eval_seeds, in the simulator the demonstrations came from (sim_demos' camera size and backend), on the
+    tasks train.eval_occlusion names (the occlusion stress or not). Prints
     the success table (Wilson 95% intervals), writes every episode to <workdir>/eval_results.json and returns the
     per-task successes and trials (what summary.json keeps)."""
     t = c.train
     seeds = [int(v) for v in str(t.eval_seeds).split(",") if v.strip()]
     policy = PolicyRuntime.from_checkpoint(workdir, PolicyOptions(execute_steps=int(t.eval_execute_steps)))
     size = int(c.data.sim_demos.image_size or c.model.image_size)
-    env = rollout.make_env(size, None, backend=c.data.sim_demos.backend)
-    log.info("evaluating the final checkpoint: %d canonical episodes per task x seeds %s on the %s backend",
-             t.eval_episodes, seeds, env.backend)
+    occlusion = str(t.eval_occlusion)
+    env = rollout.make_env(size, None, backend=c.data.sim_demos.backend, occlusion=occlusion)
+    log.info("evaluating the final checkpoint: %d canonical episodes per task x seeds %s on the %s backend"
+             " (occlusion: %s)", t.eval_episodes, seeds, env.backend, occlusion)
     result = rollout.evaluate(env, policy, range(tasks_lib.NUM_TASKS), int(t.eval_episodes), seeds,
                               int(t.eval_batch_size) or None, progress=bool(t.progress_bar))
     summary = metrics.summarize(result["episodes"])
@@ -50,7 +52,7 @@ def evaluate_final_checkpoint(c: ml_collections.ConfigDict, workdir: pathlib.Pat
     print(f"{len(result['episodes'])} episodes in {result['wall_s']:.0f} s (canonical layouts 0..{t.eval_episodes - 1}"
           f" of each task, seeds {seeds}); per-episode results in {workdir / 'eval_results.json'}", flush=True)
     settings = {"episodes_per_task": int(t.eval_episodes), "seeds": seeds, "execute_steps": int(t.eval_execute_steps),
-                "image_size": size, "backend": env.backend, "layouts": "canonical",
+                "image_size": size, "backend": env.backend, "layouts": "canonical", "occlusion": occlusion,
                 "interval": "Wilson score, 95%, over episodes x seeds"}
     (workdir / "eval_results.json").write_text(json.dumps(
         {"settings": settings, "summary": summary, "episodes": result["episodes"], "wall_s": result["wall_s"]},

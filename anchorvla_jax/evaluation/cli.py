@@ -18,6 +18,8 @@ on CPU hosts, MJX on accelerators: --backend).
 
   python eval.py --config configs/sim_tiny.py --checkpoint runs/sim_tiny
   python eval.py --policy expert --episodes 24 --seeds 0          # the scripted expert (no checkpoint)
+  python eval.py --checkpoint runs/sim_tiny --occlusion target    # the occlusion stress: the target hidden after
+                                                                  # the first frame (the anchor)
   python eval.py --compare a.json b.json --output compare.png     # success per task side by side
 """
 
@@ -41,6 +43,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--backend", choices=("auto",) + sim.BACKENDS, default="auto",
                    help="the simulator's physics: MuJoCo's C engine on a thread pool, or MJX (auto: mujoco on a CPU "
                         "host, else mjx); both run the same scene, controller and success rules")
+    p.add_argument("--occlusion", default="none", metavar="{" + ",".join(sim.OCCLUSIONS) + "}",
+                   help="the occlusion stress: 'target' hides each task's target (towel, plate, yellow cube, the "
+                        "sink's basket) from every frame after the first, which the anchor keeps; physics and "
+                        "success rules unchanged (default: none, SimplerEnv's tasks)")
     p.add_argument("--image-size", type=int, default=0,
                    help="camera resolution (0: the config's sim_demos.image_size, else the model's image size)")
     p.add_argument("--execute-steps", type=int, default=1, help="actions executed per policy call (k)")
@@ -101,6 +107,10 @@ def argument_problems(args: argparse.Namespace) -> list[str]:
     at_least("step", 0, allowed_none=True)
     at_least("ensemble_weight", 0)
     at_least("anchor_refresh_threshold", 0, allowed_none=True)
+    occlusion = getattr(args, "occlusion", "none")
+    if occlusion not in sim.OCCLUSIONS:
+        problems.append(f"--occlusion {occlusion!r}: must be one of {', '.join(sim.OCCLUSIONS)} ('target' hides each "
+                        "task's target after the first frame)")
     if args.temporal_ensemble and args.execute_steps != 1:
         problems.append(f"--temporal-ensemble with --execute-steps {args.execute_steps}: ensembling averages a "
                         "prediction for every step, so it needs --execute-steps 1")
@@ -206,7 +216,11 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
                 warnings.append(f"the model section of {args.config} differs from the checkpoint's; "
                                 "the checkpoint's is used")
     if env is None:
-        env = rollout.make_env(camera_size(args, policy, config), args.max_steps or None, backend=args.backend)
+        env = rollout.make_env(camera_size(args, policy, config), args.max_steps or None, backend=args.backend,
+                               occlusion=getattr(args, "occlusion", "none"))
+    elif env.config.occlusion != getattr(args, "occlusion", "none"):
+        raise ArgumentError(f"--occlusion {args.occlusion!r}, but the env given was built with occlusion "
+                            f"{env.config.occlusion!r}")
     size = env.config.image_width
     max_steps = env.config.max_episode_steps
     if policy is None:
@@ -232,7 +246,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
     settings = {
         "policy": described, "label": label, "tasks": [tasks_lib.TASK_NAMES[t] for t in task_ids],
         "episodes": args.episodes, "seeds": seeds, "max_steps": max_steps or "per-task", "image_size": size,
-        "backend": env.backend,
+        "backend": env.backend, "occlusion": env.config.occlusion,
         "batch_size": args.batch_size or len(result["episodes"]),
         "interval": "Wilson score, 95%, over episodes x seeds",
         "config": args.config,
@@ -240,6 +254,9 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
     results = {"settings": settings, "summary": summary, "episodes": result["episodes"], "warnings": warnings}
     for w in warnings:
         print(f"warning: {w}", file=out)
+    if env.config.occlusion != "none":
+        print(f"occlusion stress: the {env.config.occlusion} hidden from step {env.config.occlusion_start_step} on "
+              "(the first frame, the anchor, shows it)", file=out)
     print(metrics.format_table(summary, label), file=out)
     print("", file=out)
     print(metrics.format_retries(summary, label), file=out)

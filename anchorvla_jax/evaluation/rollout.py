@@ -48,10 +48,13 @@ def env_rng(spec: EpisodeSpec, index_in_task: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, spec.task), index_in_task), 0)
 
 
-def make_env(image_size: int, max_steps: int | None, render: bool = True, backend: str = "auto") -> env_lib.BridgeEnv:
-    """backend: "auto" (the C engine on CPU hosts, MJX elsewhere), "mujoco" or "mjx" (`sim.env`)."""
+def make_env(image_size: int, max_steps: int | None, render: bool = True, backend: str = "auto",
+             occlusion: str = "none") -> env_lib.BridgeEnv:
+    """backend: "auto" (the C engine on CPU hosts, MJX elsewhere), "mujoco" or "mjx" (`sim.env`). occlusion:
+    "none" or "target" (`sim.OCCLUSIONS`: the occlusion stress, `BridgeEnvConfig.occlusion`)."""
     return env_lib.BridgeEnv(env_lib.BridgeEnvConfig(render=render, image_width=image_size, image_height=image_size,
-                                                     max_episode_steps=max_steps, backend=backend))
+                                                     max_episode_steps=max_steps, backend=backend,
+                                                     occlusion=occlusion))
 
 
 def run_batch(env, policy, specs: Sequence[EpisodeSpec], rng_keys, reset_rng, record_frames: bool = False,

@@ -175,6 +175,9 @@ def base_config() -> ml_collections.ConfigDict:
     t.eval_seeds = "0"  # comma-separated seeds of the train-end evaluation
     t.eval_execute_steps = 1  # actions of each chunk run per policy call in the train-end evaluation
     t.eval_batch_size = 0  # envs per batch (0: all in one)
+    # the tasks the train-end evaluation runs (sim.OCCLUSIONS, eval.py --occlusion): "none", SimplerEnv's; "target",
+    # the occlusion stress, whose frames after the first (the anchor) lack the task's target
+    t.eval_occlusion = "none"
 
     c.mesh = mesh = ml_collections.ConfigDict()
     mesh.data = -1  # data-parallel axis size; -1: the devices left over by the other axes
@@ -417,6 +420,8 @@ def validate(c: ml_collections.ConfigDict) -> PolicyConfig:
     if c.data.sim_demos.action_labels not in SIM_ACTION_LABELS:
         raise ValueError(f"data.sim_demos.action_labels must be one of {SIM_ACTION_LABELS}, "
                          f"got {c.data.sim_demos.action_labels!r}")
+    if t.eval_occlusion not in sim.OCCLUSIONS:
+        raise ValueError(f"train.eval_occlusion must be one of {sim.OCCLUSIONS}, got {t.eval_occlusion!r}")
     if c.data.sim_demos.backend not in ("auto",) + sim.BACKENDS:
         raise ValueError(f"data.sim_demos.backend must be one of {('auto',) + sim.BACKENDS}, "
                          f"got {c.data.sim_demos.backend!r}")

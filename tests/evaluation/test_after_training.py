@@ -18,13 +18,15 @@ def test_final_checkpoint_evaluation_table_and_summary(tmp_path, monkeypatch, ca
                         classmethod(lambda cls, path, options, **k: loaded.append((path, options)) or
                                     baselines.RandomPolicy()))
     make_env = rollout.make_env
-    monkeypatch.setattr(rollout, "make_env", lambda size, max_steps, render=True, backend="auto":
-                        make_env(size, 3, render=False, backend=backend))
+    monkeypatch.setattr(rollout, "make_env", lambda size, max_steps, render=True, backend="auto", occlusion="none":
+                        make_env(size, 3, render=False, backend=backend, occlusion=occlusion))
     c = config_lib.base_config()
     c.data.sim_demos.update(enabled=True, image_size=16)
-    c.train.update(workdir=str(tmp_path), progress_bar=False, eval_episodes=2, eval_seeds="0,1", eval_execute_steps=1)
+    c.train.update(workdir=str(tmp_path), progress_bar=False, eval_episodes=2, eval_seeds="0,1", eval_execute_steps=1,
+                   eval_occlusion="target")
     evaluation = after_training.evaluate_final_checkpoint(c, tmp_path)
     assert loaded[0][0] == tmp_path and loaded[0][1].execute_steps == 1
+    assert evaluation["settings"]["occlusion"] == "target"  # the occlusion-stress tasks (train.eval_occlusion)
     assert set(evaluation["tasks"]) == set(tasks.TASK_NAMES)
     for block in evaluation["tasks"].values():
         assert block["n"] == 4 and 0 <= block["successes"] <= 4 and block["ci95"][0] <= block["ci95"][1]

@@ -26,6 +26,7 @@ BASE = ["--policy", "expert", "--no-progress"]
     (["--episodes", "30"], "pass --random-layouts"),
     (["--tasks", "widowx_nothing"], "unknown task 'widowx_nothing'"),
     (["--tasks", ","], "names no task"),
+    (["--occlusion", "arm"], "--occlusion 'arm': must be one of none, target"),
     (["--checkpoint", "/no/such/run", "--policy", "model"], "--checkpoint /no/such/run does not exist"),
 ])
 def test_each_bad_argument_is_named_before_anything_is_built(arguments, named, capsys):
@@ -55,15 +56,16 @@ def test_a_namespace_built_elsewhere_is_checked_too():
 def test_simplerenv_step_limits_by_default_and_random_layouts_on_request(monkeypatch):
     built = []
 
-    def make_env(image_size, max_steps, render=True, backend=None):
-        built.append(max_steps)
+    def make_env(image_size, max_steps, render=True, backend=None, occlusion=None):
+        built.append((max_steps, occlusion))
         raise KeyboardInterrupt  # stop before anything is compiled
 
     monkeypatch.setattr(rollout, "make_env", make_env)
-    for arguments in ([], ["--max-steps", "0"], ["--max-steps", "120"]):
+    for arguments in ([], ["--max-steps", "0"], ["--max-steps", "120", "--occlusion", "target"]):
         with pytest.raises(KeyboardInterrupt):
             cli.run_evaluation(cli.parse_args(BASE + arguments), out=io.StringIO())
-    assert built == [None, None, 120]  # None: the env's per-task limits, tasks.MAX_EPISODE_STEPS = 60/60/60/120
+    # None: the env's per-task limits, tasks.MAX_EPISODE_STEPS = 60/60/60/120
+    assert built == [(None, "none"), (None, "none"), (120, "target")]
     assert cli.parse_args(BASE + ["--episodes", "30", "--random-layouts"]).episodes == 30
     with pytest.raises(ValueError, match="random_layouts"):
         rollout.episode_specs([0], 25, [0])

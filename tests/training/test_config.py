@@ -143,6 +143,7 @@ def _invalid(**overrides):
     (dict(model__head__size="XL"), "model.head.size"),
     (dict(model__image_size=100), "multiple of 28"),
     (dict(init__checkpoint_path="/x"), "exclude each other"),
+    (dict(train__eval_occlusion="arm"), "train.eval_occlusion must be one of"),
 ])
 def test_inconsistent_options_fail_in_validate(overrides, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.").replace("(", r"\(")):
@@ -200,7 +201,8 @@ def test_the_train_and_optimizer_keys_are_their_dataclasses_fields():
     loop_fields = {f.name: f.default for f in dataclasses.fields(LoopConfig)}
     assert {k: c.train[k] for k in loop_fields} == loop_fields
     assert set(c.train) - set(loop_fields) == {"global_batch_size", "max_truncated_fraction", "eval_episodes",
-                                              "eval_seeds", "eval_execute_steps", "eval_batch_size"}
+                                              "eval_seeds", "eval_execute_steps", "eval_batch_size",
+                                              "eval_occlusion"}
     optimizer_fields = {f.name: f.default for f in dataclasses.fields(OptimizerConfig) if f.name != "total_steps"}
     assert {k: c.optimizer[k] for k in optimizer_fields} == optimizer_fields
     assert set(c.optimizer) == set(optimizer_fields)
