@@ -1,7 +1,9 @@
 """The documentation's pictures of the visual matching (docs/images/): per task, our first frame beside
-SimplerEnv's photo of its scene, and a contact sheet of the scripted expert's canonical episode.
+SimplerEnv's photo of its scene, and a contact sheet of the scripted expert's canonical episode; and of the
+occlusion-stress tasks (occlusion.jpg): per task, the first frame beside a later one as the policy sees it.
 
     python -m anchorvla_jax.sim.pictures --out docs/images          # ~5 min on two CPU cores
+    python -m anchorvla_jax.sim.pictures --out docs/images --only occlusion
 
 One batch of four envs (one canonical episode per task) runs the expert with rendering; frames are the
 policy's 224x224 input. Written as JPEG (quality 80) to keep the repository small.
@@ -19,6 +21,7 @@ from PIL import Image, ImageDraw, ImageFont
 from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.sim import env as env_lib
 from anchorvla_jax.sim import expert, tasks, visual
+from anchorvla_jax.sim import scene as scene_lib
 
 LABEL_HEIGHT = 16
 JPEG_QUALITY = 80
@@ -96,12 +99,52 @@ def write_pictures(out_dir, image_size: int = 224, episode_ids=(0, 7, 14, 21), s
     return written
 
 
+def _record_poses(env, state, expert_state):
+    return {"image": state.obs["image"], "geom_xpos": state.data.geom_xpos, "geom_xmat": state.data.geom_xmat}
+
+
+def write_occlusion_picture(out_dir, image_size: int = 224, episode_ids=(0, 7, 14, 21), later_step: int = 24
+                            ) -> pathlib.Path:
+    """occlusion.jpg: per task (one row), the scripted expert's canonical episode on the occlusion-stress tasks
+    (`BridgeEnvConfig.occlusion = "target"`): the first frame (the anchor, whole), the frame at `later_step` as
+    the policy sees it (the target hidden) and the same frame unoccluded (rendered from the same poses)."""
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = env_lib.BridgeEnv(env_lib.BridgeEnvConfig(render=True, image_width=image_size, image_height=image_size,
+                                                    occlusion="target"))
+    task_ids = np.arange(tasks.NUM_TASKS)
+    print(f"pictures: occluded expert rollout of episodes {list(episode_ids)} to step {later_step}", flush=True)
+    _, (records, _, _) = expert.rollout(env, jax.random.PRNGKey(0), np.asarray(episode_ids), task_ids,
+                                        num_steps=later_step + 1, record_fn=_record_poses)
+    records = jax.device_get(records)
+    scene = visual.build_visual_scene(env.mj_model, image_size, image_size)
+    whole = jax.jit(jax.vmap(lambda p, m, t: visual.render_frame(scene, p, m, t).rgb))(
+        records["geom_xpos"][later_step], records["geom_xmat"][later_step], task_ids)
+    rows = []
+    for task in task_ids:
+        title = tasks.TASK_TITLES[tasks.TASK_NAMES[task]]
+        target = "basket" if tasks.SCENE_OF_TASK[task] == "sink" else scene_lib.TARGET_OBJECTS[task].name
+        target = target.replace("_", " ")
+        rows.append(_row([_labelled(records["image"][0, task], f"{title}: step 0 (the anchor)"),
+                          _labelled(records["image"][later_step, task], f"step {later_step}, occluded: no {target}"),
+                          _labelled(np.asarray(whole[task]), f"step {later_step} unoccluded (not shown)")]))
+    path = out_dir / "occlusion.jpg"
+    _column(rows).save(path, quality=JPEG_QUALITY)
+    print(f"  wrote {path} ({path.stat().st_size / 1024:.0f} KB)")
+    return path
+
+
 def main(argv=None):
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="docs/images")
     parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--only", choices=("all", "visual", "occlusion"), default="all",
+                        help="visual: first_frames.jpg and the expert's sheets; occlusion: occlusion.jpg")
     args = parser.parse_args(argv)
-    write_pictures(args.out, args.image_size)
+    if args.only in ("all", "visual"):
+        write_pictures(args.out, args.image_size)
+    if args.only in ("all", "occlusion"):
+        write_occlusion_picture(args.out, args.image_size)
 
 
 if __name__ == "__main__":
