@@ -10,6 +10,7 @@ import sys
 from typing import Sequence
 
 from anchorvla_jax.arguments import ArgumentParser
+from anchorvla_jax.evaluation.videos import VIDEO_SELECTIONS
 from anchorvla_jax import sim
 from anchorvla_jax.sim import tasks as tasks_lib
 
@@ -66,6 +67,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         "does (the cached path is exact; this is for checking it)")
     p.add_argument("--output", default="results.json", help="per-episode results and the summary (JSON)")
     p.add_argument("--video-dir", default=None, help="one GIF per episode and one contact sheet per task")
+    p.add_argument("--videos", choices=VIDEO_SELECTIONS, default="all",
+                   help="with --video-dir: a GIF of every episode, or of each task's first success and first failure")
     p.add_argument("--label", default=None, help="row label in the table (default: the policy / checkpoint)")
     p.add_argument("--compare", nargs="+", default=None, metavar="RESULTS_JSON",
                    help="plot success per task of several result files side by side (to --output, a .png)")
@@ -276,7 +279,7 @@ def run_evaluation(args: argparse.Namespace, out=sys.stdout, env=None, policy=No
     print(metrics.format_latency(summary["latency"]), file=out)
     print(f"{len(result['episodes'])} episodes in {result['wall_s']:.1f} s", file=out)
     if args.video_dir:
-        written = videos.write_videos(result["episodes"], result["frames"], args.video_dir)
+        written = videos.write_videos(result["episodes"], result["frames"], args.video_dir, args.videos)
         results["videos"] = [str(p) for p in written]
         print(f"wrote {len(written)} videos / contact sheets to {args.video_dir}", file=out)
     if args.output:

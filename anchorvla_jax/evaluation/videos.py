@@ -84,14 +84,32 @@ def write_contact_sheet(task: str, episodes: Sequence[dict], frames: Sequence[np
     return path
 
 
-def write_videos(episodes: Sequence[dict], frames: Sequence[np.ndarray | None], video_dir) -> list[pathlib.Path]:
+VIDEO_SELECTIONS = ("all", "outcomes")
+
+
+def outcome_examples(episodes: Sequence[dict]) -> set[int]:
+    """Indices of each task's first successful and first failed episode (in the results' order)."""
+    chosen: dict[tuple[str, bool], int] = {}
+    for i, episode in enumerate(episodes):
+        chosen.setdefault((episode["task"], bool(episode["success"])), i)
+    return set(chosen.values())
+
+
+def write_videos(episodes: Sequence[dict], frames: Sequence[np.ndarray | None], video_dir,
+                 select: str = "all") -> list[pathlib.Path]:
+    """A GIF per episode ("all") or per task one success and one failure ("outcomes"), and a contact sheet per task
+    of every recorded episode."""
+    if select not in VIDEO_SELECTIONS:
+        raise ValueError(f"video selection {select!r}: one of {VIDEO_SELECTIONS}")
     video_dir = pathlib.Path(video_dir)
     written = []
+    gifs = outcome_examples(episodes) if select == "outcomes" else range(len(episodes))
     by_task: dict[str, list[int]] = {}
     for i, (episode, f) in enumerate(zip(episodes, frames)):
         if f is None:
             continue
-        written.append(write_episode_gif(f, episode, video_dir / f"{episode_stem(episode)}.gif"))
+        if i in gifs:
+            written.append(write_episode_gif(f, episode, video_dir / f"{episode_stem(episode)}.gif"))
         by_task.setdefault(episode["task"], []).append(i)
     for task, indices in by_task.items():
         written.append(write_contact_sheet(task, [episodes[i] for i in indices], [frames[i] for i in indices],

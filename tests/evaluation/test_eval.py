@@ -98,3 +98,19 @@ def test_checkpoint_evaluates_end_to_end_and_json_equals_table(eval_env, tiny_ch
     assert compare["labels"] == ["expert", "tiny"]
     with Image.open(plot) as image:
         assert image.size[0] > 300
+
+
+def test_outcome_videos_are_each_tasks_first_success_and_failure(tmp_path):
+    from anchorvla_jax.evaluation import videos
+
+    episodes = [{"task": t, "episode_id": i, "seed": 0, "success": s, "grasp": s, "retries": 0, "steps": 2,
+                 "success_trace": [False, s, s], "instruction": "do it"}
+                for i, (t, s) in enumerate([("widowx_stack_cube", False), ("widowx_stack_cube", True),
+                                            ("widowx_stack_cube", True), ("widowx_carrot_on_plate", False),
+                                            ("widowx_carrot_on_plate", False)])]
+    assert videos.outcome_examples(episodes) == {0, 1, 3}
+    frames = [np.zeros((3, 8, 8, 3), np.uint8)] * len(episodes)
+    written = videos.write_videos(episodes, frames, tmp_path, select="outcomes")
+    assert len([p for p in written if p.suffix == ".gif"]) == 3 and len(written) == 5  # + one sheet per task
+    with pytest.raises(ValueError, match="video selection 'some'"):
+        videos.write_videos(episodes, frames, tmp_path, select="some")
