@@ -32,6 +32,46 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return (low, high)
 
 
+def difference_interval(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval of p1 - p2 for two independent binomial rates: Newcombe's hybrid score interval (his method 10,
+    Statistics in Medicine 17, 1998), built from the two Wilson intervals; good coverage at small n and rates near
+    0 or 1, where the Wald interval fails."""
+    p1, p2 = k1 / n1, k2 / n2
+    l1, u1 = wilson_interval(k1, n1, z)
+    l2, u2 = wilson_interval(k2, n2, z)
+    d = p1 - p2
+    return (d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
+
+
+def mcnemar_exact_p(only_first: int, only_second: int) -> float:
+    """Two-sided exact McNemar p-value for paired trials: under "no difference" each discordant pair (one policy
+    succeeded where the other failed) is a fair coin."""
+    n = only_first + only_second
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_first, only_second) + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_comparison(first: Sequence[dict], second: Sequence[dict]) -> dict:
+    """Two policies' episodes on the same trials (matched by task, episode id and seed): the difference of their
+    average success (first - second) with Newcombe's interval, and the exact McNemar test on the matched pairs."""
+    def key(e):
+        return (e["task"], e["episode_id"], e["seed"])
+
+    a = {key(e): bool(e["success"]) for e in first}
+    b = {key(e): bool(e["success"]) for e in second}
+    if a.keys() != b.keys():
+        raise ValueError(f"the two results are not on the same trials ({len(a.keys() ^ b.keys())} unmatched)")
+    only_first = sum(a[k] and not b[k] for k in a)
+    only_second = sum(b[k] and not a[k] for k in a)
+    k1, k2, n = sum(a.values()), sum(b.values()), len(a)
+    low, high = difference_interval(k1, n, k2, n)
+    p = mcnemar_exact_p(only_first, only_second)
+    return {"difference": (k1 - k2) / n, "ci95": [low, high], "n": n, "only_first": only_first,
+            "only_second": only_second, "mcnemar_p": p, "significant": p < 0.05}
+
+
 def _rate_block(episodes: Sequence[dict]) -> dict:
     n = len(episodes)
     k = int(sum(bool(e["success"]) for e in episodes))
