@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Issue 19's three variants (configs/sim_small_{vanilla,anchor,anchor4d}.py) on one GPU: the shared demonstrations
+# Issue 19's three variants (configs/sim_small_{vanilla,anchor,anchor4d}.py; FAMILY=sim_cpu: configs/sim_cpu_*.py,
+# the CPU size, with NO_WHEELS=1 EVAL_SEQUENTIAL=1 and a TRAIN_DEADLINE_S past the run) on one GPU: the shared demonstrations
 # collected once, then the three trained side by side on the same card (each a small, launch-bound model that
 # leaves most of the card idle alone), then each evaluated (4 tasks x 24 canonical episodes x 3 seeds, as the
 # configs' train-end evaluation, with a GIF of a success and a failure per task) and the same on the
@@ -22,6 +23,8 @@
 set -u
 mode=${1:?probe or variants}
 steps=${2:?total steps}
+family=${FAMILY:-sim_small}  # configs/<family>_{vanilla,anchor,anchor4d}.py (sim_cpu: the CPU size)
+export FAMILY=$family
 OUT=${OUT:-/tmp/sim_small_out}
 WORK=${SIM_SMALL_WORK:-$(mktemp -d /tmp/sim_small.XXXXXX)}
 mkdir -p "$OUT" "$WORK"
@@ -41,19 +44,19 @@ stamp collect
 python3 - > "$WORK/collect.log" 2>&1 <<'PY'
 import os
 from anchorvla_jax.training import config as config_lib, run
-c = config_lib.from_file("configs/sim_small_anchor4d.py")
+c = config_lib.from_file("configs/" + os.environ.get("FAMILY", "sim_small") + "_anchor4d.py")
 if os.environ.get("EPISODES_PER_TASK"):  # a CPU smoke run of this script
     c.data.sim_demos.episodes_per_task = int(os.environ["EPISODES_PER_TASK"])
 print(run.prepare_sim_demos(c))
 PY
 rc=$?; tail -3 "$WORK/collect.log"; stamp "collect rc=$rc"
 [ $rc -eq 0 ] || exit $rc
-cp runs/sim_small/sim_demos/collect_report.json "$WORK/" 2>/dev/null
+cp "runs/$family/sim_demos/collect_report.json" "$WORK/" 2>/dev/null
 
 train_variant() {  # variant, work directory, extra train flags... (in the background: its pid is $!)
   local v=$1 w=$2; shift 2
   mkdir -p "$WORK/$v"
-  python3 train.py --config "configs/sim_small_$v.py" --config.train.total_steps="$steps" \
+  python3 train.py --config "configs/${family}_$v.py" --config.train.total_steps="$steps" \
     --config.train.workdir="$w" --config.train.progress_bar=False --config.train.eval_episodes=0 \
     ${EPISODES_PER_TASK:+--config.data.sim_demos.episodes_per_task=$EPISODES_PER_TASK} "$@" > "$WORK/$v/console.log" 2>&1 &
 }
@@ -75,11 +78,11 @@ eval_variant() {  # variant, work directory, step, episodes per task, seeds, occ
 }
 
 common_step() {  # the last step every variant saved that is a multiple of $1 (or the total $2)
-  python3 - "$1" "$2" <<'PY'
+  python3 - "$1" "$2" "$family" <<'PY'
 import pathlib, sys
-every, total = int(sys.argv[1]), int(sys.argv[2])
+every, total, family = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 def saved(v):
-    root = pathlib.Path(f"runs/sim_small_{v}/checkpoints")
+    root = pathlib.Path(f"runs/{family}_{v}/checkpoints")
     steps = [int(p.name) for p in root.iterdir() if p.name.isdigit()] if root.is_dir() else []
     return max([s for s in steps if s % every == 0 or s == total], default=0)
 print(min(saved(v) for v in ("vanilla", "anchor", "anchor4d")))
@@ -101,7 +104,7 @@ case $mode in
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.15  # six processes at once at most (the evaluations)
     declare -A pid
     for v in vanilla anchor anchor4d; do
-      train_variant "$v" "runs/sim_small_$v" --config.train.checkpoint_every="$every" --config.train.keep_checkpoints=100
+      train_variant "$v" "runs/${family}_$v" --config.train.checkpoint_every="$every" --config.train.keep_checkpoints=100
       pid[$v]=$!
     done
     alive() { for p in "${pid[@]}"; do kill -0 "$p" 2>/dev/null && return 0; done; return 1; }
@@ -113,7 +116,7 @@ case $mode in
     done
     for v in vanilla anchor anchor4d; do
       wait "${pid[$v]}"; echo "$v train rc=$? $(date -u +%H:%M:%S) (+$SECONDS s)" >> "$WORK/timeline.txt"
-      collect_variant "$v" "runs/sim_small_$v"
+      collect_variant "$v" "runs/${family}_$v"
     done
     common=$(common_step "$every" "$steps")
     echo "$common" > "$WORK/common_step.txt"; stamp "evaluating the three at step $common"
@@ -121,11 +124,15 @@ case $mode in
     evals=()
     for v in vanilla anchor anchor4d; do
       for occlusion in none target; do
-        eval_variant "$v" "runs/sim_small_$v" "$common" "${EVAL_EPISODES:-24}" "${EVAL_SEEDS:-0,1,2}" $occlusion &
-        evals+=($!)
+        if [ -n "${EVAL_SEQUENTIAL:-}" ]; then  # a CPU host: one evaluation at a time (memory)
+          eval_variant "$v" "runs/${family}_$v" "$common" "${EVAL_EPISODES:-24}" "${EVAL_SEEDS:-0,1,2}" $occlusion
+        else
+          eval_variant "$v" "runs/${family}_$v" "$common" "${EVAL_EPISODES:-24}" "${EVAL_SEEDS:-0,1,2}" $occlusion &
+          evals+=($!)
+        fi
       done
     done
-    wait "${evals[@]}"
+    [ ${#evals[@]} -eq 0 ] || wait "${evals[@]}"
     stamp "variants done" ;;
   *) echo "unknown mode $mode"; exit 2 ;;
 esac
