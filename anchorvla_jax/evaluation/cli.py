@@ -301,17 +301,13 @@ def run_compare(args, out=sys.stdout) -> dict:
         print("", file=out)
     pairs = []
     if len(results) > 1:
-        print("Differences of the average success (row - column's policy), trials matched by task, episode, seed:",
+        print("Differences of the average success (later file - earlier file), trials matched by task, episode, seed:",
               file=out)
         for i in range(len(results)):
             for j in range(i + 1, len(results)):
                 c = metrics.paired_comparison(results[j]["episodes"], results[i]["episodes"])
                 pairs.append({"first": labels[j], "second": labels[i], **c})
-                verdict = "significant" if c["significant"] else "not significant"
-                print(f"  {labels[j]} - {labels[i]}: {100 * c['difference']:+.1f} points, 95% CI "
-                      f"[{100 * c['ci95'][0]:+.1f}, {100 * c['ci95'][1]:+.1f}] (Newcombe), n = {c['n']} each; "
-                      f"{c['only_first']} trials only {labels[j]} solved, {c['only_second']} only {labels[i]}: "
-                      f"exact McNemar p = {c['mcnemar_p']:.3g} ({verdict} at 0.05)", file=out)
+                print("  " + metrics.format_difference(c, labels[j], labels[i]), file=out)
     target = args.output if args.output and args.output.endswith(".png") else "compare.png"
     path = charts.comparison_plot(results, labels, target)
     print(f"wrote {path}", file=out)

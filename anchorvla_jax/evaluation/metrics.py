@@ -72,6 +72,14 @@ def paired_comparison(first: Sequence[dict], second: Sequence[dict]) -> dict:
             "only_second": only_second, "mcnemar_p": p, "significant": p < 0.05}
 
 
+def format_difference(c: dict, first: str, second: str) -> str:
+    """One line of a `paired_comparison`."""
+    verdict = "significant" if c["significant"] else "not significant"
+    return (f"{first} - {second}: {100 * c['difference']:+.1f} points [{100 * c['ci95'][0]:+.1f}, "
+            f"{100 * c['ci95'][1]:+.1f}] (Newcombe 95%), n = {c['n']} each; {c['only_first']} trials solved only by "
+            f"{first}, {c['only_second']} only by {second}: exact McNemar p = {c['mcnemar_p']:.3g}, {verdict} at 0.05")
+
+
 def _rate_block(episodes: Sequence[dict]) -> dict:
     n = len(episodes)
     k = int(sum(bool(e["success"]) for e in episodes))
