@@ -17,11 +17,22 @@ CONSOLE_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 FILE_FORMAT = "%(asctime)s %(levelname)s %(name)s [%(filename)s:%(lineno)d]: %(message)s"
 
 
+# Library warnings that tell a user nothing (the log file keeps them): orbax looks for the step's metadata file
+# inside the item directory when the project reads a checkpoint's parameters alone (`restore_params`).
+FILE_ONLY_LIBRARY_WARNINGS = ("Metadata file does not exist",)
+
+
+def _is_project(record: logging.LogRecord) -> bool:
+    return any(record.name == name or record.name.startswith(name + ".") for name in PROJECT_LOGGERS)
+
+
 class _ProjectOrWarning(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.levelno >= logging.WARNING:
+        if _is_project(record):
             return True
-        return any(record.name == name or record.name.startswith(name + ".") for name in PROJECT_LOGGERS)
+        if record.levelno >= logging.WARNING:
+            return not any(text in record.getMessage() for text in FILE_ONLY_LIBRARY_WARNINGS)
+        return False
 
 
 def quiet_library_logs(log_file: str | pathlib.Path | None, level: int = logging.INFO) -> pathlib.Path | None:
