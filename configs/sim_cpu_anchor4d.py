@@ -8,10 +8,12 @@ sim_demos directory) for 6000 steps at batch 16. sim_cpu_anchor.py and sim_cpu_v
 Command:   python train.py --config configs/sim_cpu_anchor4d.py   (or all three and their evaluations:
            FAMILY=sim_cpu NO_WHEELS=1 TRAIN_DEADLINE_S=100000 bash benchmarks/sim_small_gpu.sh variants 6000)
 Hardware:  the 2-core CPU VM (any CPU host).
-Run time:  collection about 4 minutes (once for the three); training about 8-10 minutes per variant on 2 free
-           cores; the evaluation (4 tasks x 24 canonical episodes x 3 seeds) about 2 minutes.
-Expected outcome: not known when written. The embedded default (8 demonstrations per task, 4000 steps) solves
-           0/96; this size is there to test the variants' ordering, not to reach the issue's 70% (docs/results.md).
+Run time:  measured 2026-12-24 on the 2-core VM (load 3.5-7.5): collection 187 s (once for the three); the three
+           trained side by side 23 min (4-5 steps/s each; alone about 10 steps/s); each evaluation (4 tasks x 24
+           canonical episodes x 3 seeds) 100-170 s.
+Expected outcome: measured: 0/288 [0, 1.3%] on the canonical episodes (vanilla 1/288, anchor 0/288), 0-3/288 on
+           the occlusion-stress tasks, loss 0.76 -> 0.055; no ordering of the variants at this size (docs/results.md,
+           "Table 3 in the simulator, at the CPU size").
 """
 
 import pathlib
