@@ -25,7 +25,9 @@ environment than the unbatched one (measured: 2.7 ms vs 0.55 ms per env-step on 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 from typing import Callable, Optional
 
 import flax.struct
@@ -33,7 +35,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):  # MJX's optional Warp backend prints "Failed to import warp" here
+    from mujoco import mjx
 
 from anchorvla_jax import sim
 from anchorvla_jax.placement import committed_inputs
