@@ -11,6 +11,7 @@ import argparse
 import json
 import pathlib
 
+from anchorvla_jax.arguments import ArgumentParser
 from anchorvla_jax.evaluation import metrics
 from anchorvla_jax.sim import tasks as tasks_lib
 
@@ -54,7 +55,7 @@ def table(work: pathlib.Path) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("work", type=pathlib.Path)
     args = parser.parse_args(argv)
     print(table(args.work))

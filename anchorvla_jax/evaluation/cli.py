@@ -305,6 +305,9 @@ def run_compare(args, out=sys.stdout) -> dict:
               file=out)
         for i in range(len(results)):
             for j in range(i + 1, len(results)):
+                if "episodes" not in results[i] or "episodes" not in results[j]:
+                    print(f"  {labels[j]} - {labels[i]}: no per-episode results in one of the files", file=out)
+                    continue
                 c = metrics.paired_comparison(results[j]["episodes"], results[i]["episodes"])
                 pairs.append({"first": labels[j], "second": labels[i], **c})
                 print("  " + metrics.format_difference(c, labels[j], labels[i]), file=out)
