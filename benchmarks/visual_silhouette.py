@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import re
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -46,25 +45,25 @@ MIN_VISIBLE_FRACTION = 0.01  # poses where the meshes cover less of the frame ar
 
 
 def reference_model(mesh_dir: pathlib.Path) -> mujoco.MjModel:
-    xml = scene.build_mjcf()
+    spec = scene.build_spec()
     names = sorted({mesh for visuals in URDF_VISUALS.values() for mesh, _, _ in visuals})
     for name in names:
         if not (mesh_dir / f"WXSA-250-M-{name}.stl").is_file():
             raise FileNotFoundError(f"{mesh_dir}/WXSA-250-M-{name}.stl not found: "
                                     "pass --meshes <the wx250s mesh folder>")
-    assets = "".join(f'<mesh name="{n}" file="{mesh_dir}/WXSA-250-M-{n}.stl" scale="0.001 0.001 0.001"/>'
-                     for n in names)
-    xml = xml.replace("<worldbody>", f"<asset>{assets}</asset><worldbody>", 1)
+        spec.add_mesh(name=name, file=str(mesh_dir / f"WXSA-250-M-{name}.stl"), scale=[0.001, 0.001, 0.001])
     # URDF rpy = rotations about the fixed axes x, then y, then z: MuJoCo's extrinsic "XYZ".
-    xml = xml.replace('<compiler angle="radian"', '<compiler angle="radian" eulerseq="XYZ"', 1)
-    for body, visuals in URDF_VISUALS.items():
-        geoms = "".join(
-            f'<geom type="mesh" mesh="{mesh}" euler="{r[0]} {r[1]} {r[2]}" pos="{p[0]} {p[1]} {p[2]}" mass="0" '
-            f'contype="0" conaffinity="0" group="{MESH_GROUP}"/>' for mesh, r, p in visuals)
-        xml, count = re.subn(r'(<body name="%s"[^>]*>)' % body, lambda m: m.group(1) + geoms, xml, count=1)
-        if count != 1:
-            raise ValueError(f"body {body!r} not in scene.build_mjcf()")
-    return mujoco.MjModel.from_xml_string(xml)
+    spec.compiler.eulerseq = "XYZ"
+    for body_name, visuals in URDF_VISUALS.items():
+        body = spec.body(body_name)
+        if body is None:
+            raise ValueError(f"body {body_name!r} not in scene.build_spec()")
+        for mesh, r, p in visuals:
+            geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh, pos=list(p), mass=0, contype=0,
+                                 conaffinity=0, group=MESH_GROUP)
+            geom.alt.type = mujoco.mjtOrientation.mjORIENTATION_EULER
+            geom.alt.euler = list(r)
+    return spec.compile()
 
 
 def arm_poses(random_per_scene: int, seed: int):

@@ -143,11 +143,11 @@ FRICTION_OBJECT_TABLE = 0.75
 FRICTION_OBJECT_OBJECT = 0.5
 # Finger contacts are stiffer than MuJoCo's default impedance (0.9, 0.95): a light finger squeezing
 # with ~10 N otherwise sinks millimetres into the object and the grasp creeps.
-FINGER_SOLIMP = "0.95 0.99 0.001 0.5 2"
+FINGER_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
 FINGER_ARMATURE = 0.05
 # Time constant 2 x the 5 ms step (MuJoCo's stiffest stable choice): MJX-JAX's box-box contacts
 # otherwise let the pads sink ~4 mm, and the stored energy throws the object when the gripper opens.
-FINGER_SOLREF = "0.01 1"
+FINGER_SOLREF = (0.01, 1.0)
 
 # Camera (REFERENCE 3.7): positions in the base frame, SAPIEN quaternions (wxyz, axes forward / left
 # / up).
@@ -168,95 +168,76 @@ def sapien_camera_xyaxes(quat_wxyz) -> np.ndarray:
     return np.concatenate([-rot[:, 1], rot[:, 2]])
 
 
-def _fmt(values) -> str:
-    return " ".join(f"{float(v):.9g}" for v in values)
-
-
-def _box_inertia(mass, size):
-    x, y, z = size
-    return (mass / 12.0 * (y * y + z * z), mass / 12.0 * (x * x + z * z), mass / 12.0 * (x * x + y * y))
-
-
 FINGER_PAD_NAMES = ("left_finger_pad", "right_finger_pad")
+ROBOT_DARK, ROBOT_GREY = (0.12, 0.12, 0.13, 1.0), (0.45, 0.45, 0.48, 1.0)
+FINGER_RGBA = (0.2, 0.2, 0.22, 1.0)
+
+_BOX, _CAPSULE, _PLANE = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_PLANE
 
 
-def _robot_xml() -> str:
-    """The arm as a kinematic chain of bodies; link visuals are capsules and boxes (group 1) that
-    collide with nothing, finger pads are the only robot geoms that collide."""
-    vis = f'contype="0" conaffinity="0" group="{GROUP_ROBOT}"'
-    dark = 'rgba="0.12 0.12 0.13 1"'
-    grey = 'rgba="0.45 0.45 0.48 1"'
-    # Visual shapes per link in that link's frame, with the masses of REFERENCE 3.8 (the inertia is
-    # derived from these shapes).
-    link_visuals = [
-        '<geom name="shoulder_vis" type="capsule" fromto="0 0 0 0 0 0.04" size="0.035" '
-        f'mass="{LINK_MASSES[0]}" {vis} {dark}/>',
-        '<geom name="upper_arm_vis" type="capsule" fromto="0 0 0 0.04975 0 0.25" size="0.025" '
-        f'mass="{LINK_MASSES[1]}" {vis} {grey}/>',
-        '<geom name="upper_forearm_vis" type="capsule" fromto="0 0 0 0.175 0 0" size="0.022" '
-        f'mass="{LINK_MASSES[2]}" {vis} {grey}/>',
-        '<geom name="lower_forearm_vis" type="capsule" fromto="0 0 0 0.075 0 0" size="0.02" '
-        f'mass="{LINK_MASSES[3]}" {vis} {dark}/>',
-        '<geom name="wrist_vis" type="capsule" fromto="0 0 0 0.065 0 0" size="0.02" '
-        f'mass="{LINK_MASSES[4]}" {vis} {grey}/>',
-        '<geom name="gripper_vis" type="box" pos="0.03 0 0" size="0.03 0.03 0.02" '
-        f'mass="{LINK_MASSES[5]}" {vis} {dark}/>',
-    ]
-    parts = ['<body name="base_link" pos="0 0 0">',
-             f'<geom name="base_vis" type="box" pos="0 0 0.036" size="0.06 0.06 0.036" {vis} {dark}/>']
-    closers = ["</body>"]
-    for i, name in enumerate(ARM_JOINTS):
-        lo, hi = JOINT_LIMITS[i]
-        parts.append(f'<body name="{name}_link" pos="{_fmt(JOINT_ORIGINS[i])}" gravcomp="1">')
-        parts.append(f'<joint name="{name}" type="hinge" axis="{JOINT_AXES[i]}" range="{lo} {hi}" armature="0.1"/>')
-        parts.append(link_visuals[i])
-        closers.append("</body>")
-    # Gripper bar, fingers and TCP site, all in the gripper_link frame.
-    pad_x = TCP_OFFSET - FINGERS_LINK_OFFSET - 0.004  # pad centre: just behind the TCP
-    hx, hy, hz = FINGER_PAD_HALF
-    parts.append(
-        f'<body name="fingers_link" pos="{FINGERS_LINK_OFFSET} 0 0" gravcomp="1">'
-        f'<geom name="gripper_bar_vis" type="box" size="0.008 0.045 0.012" mass="{GRIPPER_BAR_MASS}" {vis} {dark}/>'
-        f'<site name="tcp" pos="{TCP_OFFSET - FINGERS_LINK_OFFSET} 0 0" size="0.004"/>'
-        '<body name="left_finger_link" gravcomp="1">'
-        f'<joint name="left_finger" type="slide" axis="0 1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
-        f'armature="{FINGER_ARMATURE}"/>'
-        f'<geom name="left_finger_pad" type="box" pos="{pad_x} {-FINGER_INNER_INSET + hy} 0" size="{hx} {hy} {hz}" '
-        f'mass="{FINGER_MASS}" contype="0" conaffinity="0" group="{GROUP_ROBOT}" rgba="0.2 0.2 0.22 1"/>'
+def _geom(body: mujoco.MjsBody, name: str, geom_type, size, group: int, rgba, *, pos=(0.0, 0.0, 0.0), fromto=None,
+          mass=None, contype: int = 0, conaffinity: int = 0) -> mujoco.MjsGeom:
+    """A geom of `body`; with `fromto` (capsules) the pose comes from the segment, else from `pos`."""
+    geom = body.add_geom(name=name, type=geom_type, group=group, rgba=list(rgba), contype=contype,
+                         conaffinity=conaffinity)
+    geom.size[:len(size)] = size
+    if fromto is not None:
+        geom.fromto = list(fromto)
+    else:
+        geom.pos = list(pos)
+    if mass is not None:
+        geom.mass = mass
+    return geom
 
-        "</body>"
-        '<body name="right_finger_link" gravcomp="1">'
-        f'<joint name="right_finger" type="slide" axis="0 -1 0" range="{FINGER_RANGE[0]} {FINGER_RANGE[1]}" '
-        f'armature="{FINGER_ARMATURE}"/>'
-        f'<geom name="right_finger_pad" type="box" pos="{pad_x} {FINGER_INNER_INSET - hy} 0" size="{hx} {hy} {hz}" '
-        f'mass="{FINGER_MASS}" contype="0" conaffinity="0" group="{GROUP_ROBOT}" rgba="0.2 0.2 0.22 1"/>'
 
-        "</body>"
-        "</body>"
+def _add_robot(world: mujoco.MjsBody) -> None:
+    """The arm as a kinematic chain of bodies; link visuals are capsules and boxes (group 1) that collide with
+    nothing, finger pads are the only robot geoms that collide (through the explicit pairs of `_add_contacts`)."""
+    # Visual shapes per link in that link's frame, with the masses of REFERENCE 3.8 (the inertia is derived from
+    # these shapes): (name, type, size, fromto or None, pos, colour).
+    link_visuals = (
+        ("shoulder_vis", _CAPSULE, (0.035,), (0, 0, 0, 0, 0, 0.04), None, ROBOT_DARK),
+        ("upper_arm_vis", _CAPSULE, (0.025,), (0, 0, 0, 0.04975, 0, 0.25), None, ROBOT_GREY),
+        ("upper_forearm_vis", _CAPSULE, (0.022,), (0, 0, 0, 0.175, 0, 0), None, ROBOT_GREY),
+        ("lower_forearm_vis", _CAPSULE, (0.02,), (0, 0, 0, 0.075, 0, 0), None, ROBOT_DARK),
+        ("wrist_vis", _CAPSULE, (0.02,), (0, 0, 0, 0.065, 0, 0), None, ROBOT_GREY),
+        ("gripper_vis", _BOX, (0.03, 0.03, 0.02), None, (0.03, 0, 0), ROBOT_DARK),
     )
-    return "\n".join(parts + closers[::-1])
+    body = world.add_body(name="base_link")
+    _geom(body, "base_vis", _BOX, (0.06, 0.06, 0.036), GROUP_ROBOT, ROBOT_DARK, pos=(0, 0, 0.036))
+    for i, name in enumerate(ARM_JOINTS):
+        body = body.add_body(name=f"{name}_link", pos=list(JOINT_ORIGINS[i]), gravcomp=1.0)
+        body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[float(v) for v in JOINT_AXES[i].split()],
+                       range=list(JOINT_LIMITS[i]), armature=0.1)
+        vis_name, geom_type, size, fromto, pos, rgba = link_visuals[i]
+        _geom(body, vis_name, geom_type, size, GROUP_ROBOT, rgba, fromto=fromto, pos=pos or (0, 0, 0),
+              mass=LINK_MASSES[i])
+    # Gripper bar, fingers and TCP site, all in the gripper_link frame.
+    fingers = body.add_body(name="fingers_link", pos=[FINGERS_LINK_OFFSET, 0, 0], gravcomp=1.0)
+    _geom(fingers, "gripper_bar_vis", _BOX, (0.008, 0.045, 0.012), GROUP_ROBOT, ROBOT_DARK, mass=GRIPPER_BAR_MASS)
+    fingers.add_site(name="tcp", pos=[TCP_OFFSET - FINGERS_LINK_OFFSET, 0, 0], size=[0.004, 0.005, 0.005])
+    pad_x = TCP_OFFSET - FINGERS_LINK_OFFSET - 0.004  # pad centre: just behind the TCP
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        finger = fingers.add_body(name=f"{side}_finger_link", gravcomp=1.0)
+        finger.add_joint(name=f"{side}_finger", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0],
+                         range=list(FINGER_RANGE), armature=FINGER_ARMATURE)
+        _geom(finger, f"{side}_finger_pad", _BOX, FINGER_PAD_HALF, GROUP_ROBOT, FINGER_RGBA,
+              pos=(pad_x, sign * (-FINGER_INNER_INSET + FINGER_PAD_HALF[1]), 0), mass=FINGER_MASS)
 
 
-def _objects_xml() -> str:
-    parts = []
-    obj = f'contype="0" conaffinity="0" group="{GROUP_OBJECT}"'
+def _add_objects(world: mujoco.MjsBody) -> None:
     for i, spec in enumerate(SOURCE_OBJECTS):
         half = np.asarray(spec.size) / 2
-        mass = spec.mass
         x, y = PARKED_SOURCE_XY[i]
-        parts.append(
-            f'<body name="{spec.name}" pos="{x} {y} {half[2]}">'
-            f'<freejoint name="{spec.name}_joint"/>'
-            f'<inertial pos="0 0 0" mass="{mass:.6g}" diaginertia="{_fmt(_box_inertia(mass, spec.size))}"/>'
-            f'<geom name="{spec.name}" type="box" size="{_fmt(half)}" rgba="{_fmt(spec.rgba)}" {obj}/>'
-            "</body>"
-        )
+        body = world.add_body(name=spec.name, pos=[x, y, half[2]])
+        body.add_freejoint(name=f"{spec.name}_joint")
+        _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba, mass=spec.mass)  # a solid box's inertia
     # Targets are mocap bodies: fixed for the episode, placed per environment (a simplification:
     # SimplerEnv's towel, plate and yellow cube are dynamic but are not meant to move).
     for i, spec in enumerate(TARGET_OBJECTS):
         half = np.asarray(spec.size) / 2
-        parts.append(f'<body name="{spec.name}" mocap="true" pos="{-1.5 - 0.3 * i} 0 {PARKED_TARGET_Z}">')
-        parts.append(f'<geom name="{spec.name}" type="box" size="{_fmt(half)}" rgba="{_fmt(spec.rgba)}" {obj}/>')
+        body = world.add_body(name=spec.name, mocap=True, pos=[-1.5 - 0.3 * i, 0, PARKED_TARGET_Z])
+        _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba)
         if spec is TARGET_PLANE:
             # Four walls around the plane: the yellow basket.
             wx = half[0] + BASKET_WALL_GAP + BASKET_WALL_THICKNESS
@@ -270,93 +251,89 @@ def _objects_xml() -> str:
                 ("basket_wall_ny", (0, -wy, zc), (wx - t, t, h)),
             )
             for name, pos, size in walls:
-                parts.append(
-                    f'<geom name="{name}" type="box" pos="{_fmt(pos)}" size="{_fmt(size)}" '
-                    f'rgba="0.95 0.8 0.15 1" {obj}/>'
-                )
-        parts.append("</body>")
-    return "\n".join(parts)
+                _geom(body, name, _BOX, size, GROUP_OBJECT, TARGET_PLANE.rgba, pos=pos)
 
 
-def _contact_pairs_xml() -> str:
+def _add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction: float, solimp=None, solref=None) -> None:
+    pair = spec.add_pair(geomname1=geom1, geomname2=geom2, condim=3, friction=[friction, friction, 0.005, 0.0001,
+                                                                                 0.0001])
+    if solimp is not None:
+        pair.solimp = list(solimp)
+    if solref is not None:
+        pair.solref = list(solref)
+
+
+def _add_contacts(spec: mujoco.MjSpec) -> None:
     """Only the pairs that matter collide (MJX's cost grows with every pair): fingers x sources,
     sources x table, each source x its own target: 64 contact slots."""
-    parts = []
-    for spec in SOURCE_OBJECTS:
+    for obj in SOURCE_OBJECTS:
         for finger in FINGER_PAD_NAMES:
-            parts.append(f'<pair geom1="{finger}" geom2="{spec.name}" condim="3" '
-                         f'friction="{FRICTION_FINGER_OBJECT} {FRICTION_FINGER_OBJECT} 0.005 0.0001 0.0001" '
-                         f'solimp="{FINGER_SOLIMP}" solref="{FINGER_SOLREF}"/>')
-        parts.append(f'<pair geom1="table" geom2="{spec.name}" condim="3" '
-                     f'friction="{FRICTION_OBJECT_TABLE} {FRICTION_OBJECT_TABLE} 0.005 0.0001 0.0001"/>')
+            _add_pair(spec, finger, obj.name, FRICTION_FINGER_OBJECT, FINGER_SOLIMP, FINGER_SOLREF)
+        _add_pair(spec, "table", obj.name, FRICTION_OBJECT_TABLE)
     for src, tgt in zip(SOURCE_OBJECTS, TARGET_OBJECTS):
-        parts.append(f'<pair geom1="{tgt.name}" geom2="{src.name}" condim="3" '
-                     f'friction="{FRICTION_OBJECT_OBJECT} {FRICTION_OBJECT_OBJECT} 0.005 0.0001 0.0001"/>')
+        _add_pair(spec, tgt.name, src.name, FRICTION_OBJECT_OBJECT)
     # The basket walls are drawn but do not collide: 16 more contacts would cost ~20% of a step,
     # and the eggplant is judged against the target plane only.
-    return "\n".join(parts)
 
 
-def _actuators_xml() -> str:
-    parts = []
-    for i, name in enumerate(ARM_JOINTS):
-        lo, hi = JOINT_LIMITS[i]
-        f = ARM_FORCE_LIMITS[i]
-        parts.append(
-            f'<position name="{name}" joint="{name}" kp="{ARM_STIFFNESS[i]}" kv="{ARM_DAMPING[i]}" '
-            f'ctrlrange="{lo} {hi}" forcerange="{-f} {f}"/>'
-        )
-    lo, hi = FINGER_TARGET_RANGE
-    for finger in ("left_finger", "right_finger"):
-        parts.append(
-            f'<position name="{finger}" joint="{finger}" kp="{GRIPPER_STIFFNESS}" kv="{GRIPPER_DAMPING}" '
-            f'ctrlrange="{lo} {hi}" forcerange="{-GRIPPER_FORCE_LIMIT} {GRIPPER_FORCE_LIMIT}"/>'
-        )
-    return "\n".join(parts)
+def _add_actuators(spec: mujoco.MjSpec) -> None:
+    limits = [(name, JOINT_LIMITS[i], ARM_STIFFNESS[i], ARM_DAMPING[i], ARM_FORCE_LIMITS[i])
+              for i, name in enumerate(ARM_JOINTS)]
+    limits += [(finger, FINGER_TARGET_RANGE, GRIPPER_STIFFNESS, GRIPPER_DAMPING, GRIPPER_FORCE_LIMIT)
+               for finger in ("left_finger", "right_finger")]
+    for name, ctrl_range, kp, kv, force in limits:
+        actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                                     ctrlrange=list(ctrl_range), forcerange=[-force, force])
+        actuator.set_to_position(kp=kp, kv=kv)
 
 
-def _camera_xml(name: str, camera) -> str:
+def _add_camera(world: mujoco.MjsBody, name: str, camera) -> None:
     pos, quat = camera
-    return (f'<camera name="{name}" mode="fixed" pos="{_fmt(pos)}" xyaxes="{_fmt(sapien_camera_xyaxes(quat))}" '
-            f'fovy="{CAMERA_FOVY_DEG}"/>')
+    cam = world.add_camera(name=name, mode=mujoco.mjtCamLight.mjCAMLIGHT_FIXED, pos=list(pos), fovy=CAMERA_FOVY_DEG)
+    cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
+    cam.alt.xyaxes = list(sapien_camera_xyaxes(quat))
 
 
-def build_mjcf(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10, ls_iterations: int = 10) -> str:
-    """The whole scene as an MJCF string."""
-    return f"""<mujoco model="widowx_bridge">
-  <compiler angle="radian" autolimits="true"/>
-  <option timestep="{timestep}" integrator="implicitfast" cone="{CONE}" impratio="{IMPRATIO}" jacobian="dense"
-          solver="Newton" iterations="{solver_iterations}" ls_iterations="{ls_iterations}">
-    <flag eulerdamp="disable"/>
-  </option>
-  <visual><global offwidth="640" offheight="480"/></visual>
-  <worldbody>
-    <light name="key" directional="true" pos="0 0 2" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
-    <light name="fill" directional="true" pos="0 0 2" dir="-1 -0.5 -1" diffuse="0.3 0.3 0.3"/>
-    <geom name="table" type="plane" size="0 0 0.05" rgba="0.55 0.42 0.3 1" contype="0" conaffinity="0" \
-group="{GROUP_SCENERY}"/>
-    {_camera_xml("third_person", CAMERA_FLAT)}
-    {_camera_xml("third_person_sink", CAMERA_SINK)}
-    {_robot_xml()}
-    {_objects_xml()}
-  </worldbody>
-  <equality>
-    <joint name="finger_mimic" joint1="right_finger" joint2="left_finger" polycoef="0 1 0 0 0"/>
-  </equality>
-  <contact>
-    {_contact_pairs_xml()}
-  </contact>
-  <actuator>
-    {_actuators_xml()}
-  </actuator>
-</mujoco>
-"""
+def build_spec(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10,
+               ls_iterations: int = 10) -> mujoco.MjSpec:
+    """The whole scene as a `mujoco.MjSpec` (`build_spec().to_xml()` is its MJCF)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = "widowx_bridge"
+    spec.compiler.degree = False
+    spec.compiler.autolimits = True
+    opt = spec.option
+    opt.timestep = timestep
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL if CONE == "pyramidal" else mujoco.mjtCone.mjCONE_ELLIPTIC
+    opt.impratio = IMPRATIO
+    opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    opt.iterations = solver_iterations
+    opt.ls_iterations = ls_iterations
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = 640, 480
+    world = spec.worldbody
+    world.add_light(name="key", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=[0, 0, 2], dir=[0, 0, -1],
+                    diffuse=[0.8, 0.8, 0.8])
+    world.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=[0, 0, 2], dir=[-1, -0.5, -1],
+                    diffuse=[0.3, 0.3, 0.3])
+    _geom(world, "table", _PLANE, (0, 0, 0.05), GROUP_SCENERY, (0.55, 0.42, 0.3, 1))
+    _add_camera(world, "third_person", CAMERA_FLAT)
+    _add_camera(world, "third_person_sink", CAMERA_SINK)
+    _add_robot(world)
+    _add_objects(world)
+    mimic = spec.add_equality(name="finger_mimic", type=mujoco.mjtEq.mjEQ_JOINT, name1="right_finger",
+                              name2="left_finger", objtype=mujoco.mjtObj.mjOBJ_JOINT)
+    mimic.data[:5] = [0, 1, 0, 0, 0]  # polycoef: right = left
+    _add_contacts(spec)
+    _add_actuators(spec)
+    return spec
 
 
 @functools.lru_cache(maxsize=8)
 def build_model(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10,
                 ls_iterations: int = 10) -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(build_mjcf(timestep, solver_iterations, ls_iterations))
+    return build_spec(timestep, solver_iterations, ls_iterations).compile()
 
 
 @dataclasses.dataclass(frozen=True)
