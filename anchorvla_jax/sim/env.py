@@ -164,9 +164,6 @@ class BridgeEnv:
         self.max_episode_steps = np.asarray(limits, np.int32)
         self.trace_length = int(self.max_episode_steps.max())
         self.layouts = {k: jnp.asarray(v, jnp.float32) for k, v in tasks.canonical_layouts().items()}
-        # Basket walls belong to the eggplant's target.
-        self._basket_wall_geoms = np.asarray([mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in
-                                              ("basket_wall_px", "basket_wall_nx", "basket_wall_py", "basket_wall_ny")])
         self._render_fn = render_fn
         if config.render and render_fn is None:
             self._render_fn = default_render_fn(self.mj_model, config.image_width, config.image_height)
@@ -195,29 +192,40 @@ class BridgeEnv:
 
     def _reset_values(self, rng, episode_id, task):
         """One env at reset: its configuration (qpos, mocap_pos, mocap_quat, ctrl), from which each backend makes
-        its physics data, and its info and metrics."""
+        its physics data and lets the objects settle (`scene.SETTLE_STEPS`, then `_settled`), and its info and
+        metrics. The task's objects start `scene.DROP_HEIGHT` above their resting heights (SimplerEnv drops them)."""
         idx = self.index
         src_xy, src_yaw, tgt_xy, tgt_yaw = self._layout(rng, episode_id, task)
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         init_q = jnp.where(task == tasks.EGGPLANT, jnp.asarray(scene.INIT_QPOS_SINK, jnp.float32),
                            jnp.asarray(scene.INIT_QPOS_FLAT, jnp.float32))
         qpos = qpos.at[idx.arm_qpos_adr].set(init_q[:6]).at[idx.finger_qpos_adr].set(init_q[6:])
-        # The task's source sits on the table at its layout; the others stay parked (qpos0).
-        for k in range(tasks.NUM_TASKS):
-            adr = int(idx.source_qpos_adr[k])
-            half_z = float(tasks.SOURCE_HALF[k, 2])
-            active = task == k
-            pose = jnp.concatenate([src_xy, jnp.array([half_z]), yaw_quat(src_yaw)])
-            qpos = qpos.at[adr:adr + 7].set(jnp.where(active, pose, qpos[adr:adr + 7]))
         mocap_pos = jnp.asarray(self.mj_model.body_pos[self.mj_model.body_mocapid >= 0][
             np.argsort(self.mj_model.body_mocapid[self.mj_model.body_mocapid >= 0])], jnp.float32)
         mocap_quat = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (self.mj_model.nmocap, 1))
+
+        def place_free(qpos, adr, active, xy, yaw, z):
+            pose = jnp.concatenate([xy, jnp.array([z + scene.DROP_HEIGHT]), yaw_quat(yaw)])
+            return qpos.at[adr:adr + 7].set(jnp.where(active, pose, qpos[adr:adr + 7]))
+
+        # The task's objects at their layout; the others stay parked (qpos0 / the model's mocap poses).
         for k in range(tasks.NUM_TASKS):
-            mid = int(idx.target_mocap[k])
             active = task == k
-            pos = jnp.concatenate([tgt_xy, jnp.array([float(tasks.TARGET_HALF[k, 2])])])
-            mocap_pos = mocap_pos.at[mid].set(jnp.where(active, pos, mocap_pos[mid]))
-            mocap_quat = mocap_quat.at[mid].set(jnp.where(active, yaw_quat(tgt_yaw), mocap_quat[mid]))
+            qpos = place_free(qpos, int(idx.source_qpos_adr[k]), active, src_xy, src_yaw,
+                              float(tasks.SOURCE_REST_Z[k]))
+            if idx.target_qpos_adr[k] >= 0:
+                qpos = place_free(qpos, int(idx.target_qpos_adr[k]), active, tgt_xy, tgt_yaw,
+                                  float(tasks.TARGET_REST_Z[k]))
+            else:
+                mid = int(idx.target_mocap[k])
+                pos = jnp.concatenate([tgt_xy, jnp.array([float(tasks.TARGET_REST_Z[k])])])
+                mocap_pos = mocap_pos.at[mid].set(jnp.where(active, pos, mocap_pos[mid]))
+                mocap_quat = mocap_quat.at[mid].set(jnp.where(active, yaw_quat(tgt_yaw), mocap_quat[mid]))
+        in_sink = task == tasks.EGGPLANT
+        sink = idx.sink_mocap
+        mocap_pos = mocap_pos.at[sink].set(jnp.where(in_sink, jnp.asarray(scene.sink_origin_in_base(), jnp.float32),
+                                                     mocap_pos[sink]))
+        mocap_quat = mocap_quat.at[sink].set(yaw_quat(jnp.float32(scene.sink_yaw_in_base())))
         finger_target = jnp.asarray(scene.FINGER_TARGET_RANGE[1], jnp.float32)
         ctrl = jnp.concatenate([init_q[:6], finger_target[None], finger_target[None]])
         tcp_pos, tcp_rot = controller.tcp_pose(init_q[:6])
@@ -232,7 +240,7 @@ class BridgeEnv:
             "finger_target": finger_target,
             "ik_ok": jnp.array(True),
             "gripper_closed_cmd": jnp.array(False),
-            "source_init_pos": qpos[jnp.asarray(idx.source_qpos_adr)[task] + jnp.arange(3)],
+            "source_init_pos": jnp.zeros(3, jnp.float32),  # the settled position (`_settled`)
             # [source x, y, yaw, target x, y, yaw] of this episode (base frame): `sim.collect` checks it
             "layout": jnp.stack([src_xy[0], src_xy[1], src_yaw, tgt_xy[0], tgt_xy[1], tgt_yaw]).astype(jnp.float32),
         }
@@ -249,6 +257,10 @@ class BridgeEnv:
             "ik_failures": jnp.zeros((), jnp.int32),
         }
         return (qpos, mocap_pos, mocap_quat, ctrl), info, metrics
+
+    def _settled(self, info, xpos):
+        """One env's info once its objects have settled (`xpos`: the body positions after the settle steps)."""
+        return {**info, "source_init_pos": xpos[jnp.asarray(self.index.source_body)[info["task_id"]]]}
 
     # -- step --------------------------------------------------------------------------------------------
     def _bridge_state(self, qpos):
@@ -268,8 +280,7 @@ class BridgeEnv:
         other = jnp.where(g0 == src, g1, g0)
         tgt = jnp.asarray(idx.target_geom)[task]
         robot = jnp.isin(other, jnp.asarray(idx.robot_geoms))
-        is_target = (other == tgt) | ((task == tasks.EGGPLANT) & jnp.isin(other, jnp.asarray(self._basket_wall_geoms)))
-        touches_other = jnp.any(touching & involves_src & ~robot & ~is_target)
+        touches_other = jnp.any(touching & involves_src & ~robot & (other != tgt))
         closing_y = gripper_rot[:, 1]
 
         def finger_grasps(pads, closing_dir):
@@ -303,7 +314,7 @@ class BridgeEnv:
         info, metrics = state.info, state.metrics
         task = info["task_id"]
         source_pos = data.xpos[jnp.asarray(idx.source_body)[task]]
-        target_pos_obj = data.mocap_pos[jnp.asarray(idx.target_mocap)[task]]
+        target_pos_obj = data.xpos[jnp.asarray(idx.target_body)[task]]
         touches_other, left, right = self.contact_summary(data, task)
         success, xy_flag, _ = tasks.success_flags(task, source_pos, target_pos_obj, touches_other)
         success = success & ~invalid
@@ -357,8 +368,9 @@ class BridgeEnv:
         return state.data.xpos[b, body], state.data.xmat[b, body]
 
     def target_position(self, state: EnvState):
-        mocap = jnp.asarray(self.index.target_mocap)[state.info["task_id"]]
-        return state.data.mocap_pos[jnp.arange(mocap.shape[0]), mocap]
+        """Position (B, 3) of each env's target object (free or mocap)."""
+        body = jnp.asarray(self.index.target_body)[state.info["task_id"]]
+        return state.data.xpos[jnp.arange(body.shape[0]), body]
 
     def tcp(self, state: EnvState):
         """Measured TCP position (B, 3) and rotation (B, 3, 3) from MuJoCo's site."""
@@ -409,8 +421,9 @@ class MjxBridgeEnv(BridgeEnv):
         data = mjx.make_data(self.mj_model, impl="jax")
         data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat, ctrl=ctrl)
         data = mjx.forward(self.mjx_model, data)
+        data = jax.lax.fori_loop(0, scene.SETTLE_STEPS, lambda _, d: mjx.step(self.mjx_model, d), data)
         return EnvState(data=data, obs={"state": self._bridge_state(data.qpos)}, reward=jnp.zeros(()),
-                        done=jnp.array(False), metrics=metrics, info=info)
+                        done=jnp.array(False), metrics=metrics, info=self._settled(info, data.xpos))
 
     def _reset_batch(self, rng, episode_ids, task_ids):
         episode_ids = jnp.asarray(episode_ids, jnp.int32)

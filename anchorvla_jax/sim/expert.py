@@ -27,8 +27,11 @@ APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, RELEASE, RETREAT = range(8)
 MAX_TRANSLATION_PER_STEP = 0.03  # m per 5 Hz step (BridgeData's typical action magnitude)
 MAX_ROTATION_PER_STEP = 0.25  # rad per step
 HOVER_HEIGHT = 0.07  # above the grasp height
-CARRY_HEIGHT = 0.11  # TCP height while carrying
-MIN_GRASP_TCP_Z = 0.016  # the pads reach 12 mm below the TCP; keep them clear of the table
+CARRY_HEIGHT = 0.11  # TCP height above the source's starting surface while carrying
+# In the sink the eggplant is lifted over the ridge between basin and basket (its top 6 cm above the basin floor):
+# the TCP carries 4.5 cm above the ridge, so that the held eggplant (its bottom ~2 cm below the TCP) clears it.
+RIDGE_CLEARANCE = 0.045
+MIN_GRASP_TCP_Z = 0.016  # above the surface: the pads reach 12 mm below the TCP; keep them clear of it
 PLACE_CLEARANCE = 0.012  # object bottom above the target's top when released
 CLOSE_STEPS, RELEASE_STEPS = 3, 4
 # Opening in small finger steps lets the contacts relax: snapping the fingers open releases the
@@ -51,9 +54,17 @@ class ExpertState:
     grasp_yaw: jax.Array
     hold_offset_z: jax.Array  # TCP z minus object z while held
     grasp_shift: jax.Array  # grasp point along the object's long axis (m)
-    carry_height: jax.Array
+    carry_offset: jax.Array  # added to `carry_height(task)`
     release_from: jax.Array  # finger position when the release starts
     rng: jax.Array
+
+
+def carry_height(task):
+    """TCP height (base frame) while carrying the task's source: CARRY_HEIGHT above its surface, and over the sink's
+    ridge for the eggplant."""
+    surface = jnp.asarray(tasks.SOURCE_SURFACE_Z)[task]
+    ridge = scene.sink_surface_z("sink_ridge") + RIDGE_CLEARANCE
+    return jnp.where(task == tasks.EGGPLANT, jnp.maximum(surface + CARRY_HEIGHT, ridge), surface + CARRY_HEIGHT)
 
 
 def init_expert(rng, batch_size: int, noise_scale: float = 0.0) -> ExpertState:
@@ -65,8 +76,7 @@ def init_expert(rng, batch_size: int, noise_scale: float = 0.0) -> ExpertState:
         grasp_yaw=jnp.zeros((batch_size,)),
         hold_offset_z=jnp.zeros((batch_size,)),
         grasp_shift=noise_scale * jax.random.uniform(k_shift, (batch_size,), minval=-0.012, maxval=0.012),
-        carry_height=CARRY_HEIGHT + noise_scale * jax.random.uniform(k_height, (batch_size,), minval=-0.02,
-                                                                     maxval=0.03),
+        carry_offset=noise_scale * jax.random.uniform(k_height, (batch_size,), minval=-0.02, maxval=0.03),
         release_from=jnp.zeros((batch_size,)),
         rng=rngs[1:],
     )
@@ -95,7 +105,8 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
     current_tool_yaw = jnp.arctan2(-target_rot[0, 1], target_rot[1, 1])
     yaw_candidate = _wrap_near(object_yaw, current_tool_yaw, YAW_PERIOD[task])
     grasp_xy = src_pos[:2] + es.grasp_shift * long_axis[:2]
-    grasp_z = jnp.maximum(src_pos[2], MIN_GRASP_TCP_Z)
+    grasp_z = jnp.maximum(src_pos[2], jnp.asarray(tasks.SOURCE_SURFACE_Z)[task] + MIN_GRASP_TCP_Z)
+    carry_z = carry_height(task) + es.carry_offset
     # Lock the yaw once the descent starts so the gripper does not turn with a nudged object.
     grasp_yaw = jnp.where(phase == APPROACH, yaw_candidate, es.grasp_yaw)
     goal_rot = _rz(grasp_yaw) @ ROT_DOWN
@@ -106,15 +117,15 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
         [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == LIFT, phase == CARRY,
          phase == LOWER, phase == RELEASE],
         [jnp.append(grasp_xy, grasp_z + HOVER_HEIGHT), jnp.append(grasp_xy, grasp_z), target_pos,
-         jnp.append(target_pos[:2], es.carry_height), jnp.append(carry_xy, es.carry_height),
+         jnp.append(target_pos[:2], carry_z), jnp.append(carry_xy, carry_z),
          jnp.append(target_pos[:2], place_z), target_pos],
-        jnp.append(target_pos[:2], es.carry_height + 0.03),
+        jnp.append(target_pos[:2], carry_z + 0.03),
     )
     close = (phase >= CLOSE) & (phase <= LOWER)
     reached = jnp.linalg.norm(tcp_pos - goal) < REACHED_TOLERANCE
     rot_err = controller.matrix_to_axis_angle(goal_rot @ target_rot.T)
     aligned = jnp.linalg.norm(rot_err) < 0.05
-    lifted = src_pos[2] - src_half_z > LIFT_CHECK
+    lifted = src_pos[2] - src_half_z - jnp.asarray(tasks.SOURCE_SURFACE_Z)[task] > LIFT_CHECK
     over_target = jnp.linalg.norm(src_pos[:2] - tgt_pos[:2]) < 0.006
     timeout = steps >= PHASE_TIMEOUT
 
@@ -148,7 +159,7 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
         grasp_yaw=grasp_yaw,
         hold_offset_z=hold_offset_z,
         grasp_shift=es.grasp_shift,
-        carry_height=es.carry_height,
+        carry_offset=es.carry_offset,
         release_from=release_from,
         rng=k_next,
     )
@@ -216,3 +227,60 @@ def _host_rollout(env, k_reset, k_expert, episode_ids, task_ids, noise_scale, nu
         records.append(jax.device_get(record))
         state = env.step(state, action)
     return state, jax.tree.map(lambda *steps: np.stack(steps), *records)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# A push-only policy: the test that a task cannot be solved without a grasp (issue 17). The gripper stays closed; the
+# TCP goes down behind the source (on the far side from the target), to just above the surface, and pushes: the
+# closed fingers drive the source along the surface towards the target's centre, closed loop on the source's measured
+# position, for the rest of the episode.
+PUSH_BEHIND, PUSH_DOWN, PUSH = range(3)
+PUSH_STANDOFF = 0.05  # start this far behind the source's centre (beyond its half length and the pads)
+PUSH_TCP_Z = MIN_GRASP_TCP_Z  # above the surface: the pads' lowest point 4 mm above it
+
+
+@flax.struct.dataclass
+class PusherState:
+    phase: jax.Array
+    phase_steps: jax.Array
+    direction: jax.Array  # (B, 2) the push direction, fixed when the descent starts
+
+
+def init_pusher(batch_size: int) -> PusherState:
+    return PusherState(phase=jnp.zeros((batch_size,), jnp.int32), phase_steps=jnp.zeros((batch_size,), jnp.int32),
+                       direction=jnp.zeros((batch_size, 2)))
+
+
+def _pusher_one(ps, target_pos, target_rot, tcp_pos, src_pos, tgt_pos, task):
+    phase, steps = ps.phase, ps.phase_steps
+    offset = tgt_pos[:2] - src_pos[:2]
+    direction = jnp.where(phase == PUSH_BEHIND, offset / (jnp.linalg.norm(offset) + 1e-9), ps.direction)
+    surface = jnp.asarray(tasks.SOURCE_SURFACE_Z)[task]
+    behind = src_pos[:2] - PUSH_STANDOFF * direction
+    push_xy = tcp_pos[:2] + offset  # drive the source's centre onto the target's
+    goal = jnp.select([phase == PUSH_BEHIND, phase == PUSH_DOWN],
+                      [jnp.append(behind, surface + HOVER_HEIGHT), jnp.append(behind, surface + PUSH_TCP_Z)],
+                      jnp.append(push_xy, surface + PUSH_TCP_Z))
+    reached = jnp.linalg.norm(tcp_pos - goal) < REACHED_TOLERANCE
+    advance = (phase < PUSH) & (reached | (steps >= PHASE_TIMEOUT))
+    next_phase = jnp.where(advance, phase + 1, phase)
+    delta = goal - target_pos
+    delta = delta * jnp.minimum(1.0, MAX_TRANSLATION_PER_STEP / (jnp.linalg.norm(delta) + 1e-9))
+    rot_err = controller.matrix_to_axis_angle(ROT_DOWN @ target_rot.T)
+    rot = rot_err * jnp.minimum(1.0, MAX_ROTATION_PER_STEP / (jnp.linalg.norm(rot_err) + 1e-9))
+    action = jnp.concatenate([delta, rot, jnp.array([-1.0])])
+    return action, PusherState(phase=next_phase, phase_steps=jnp.where(advance, 0, steps + 1), direction=direction)
+
+
+@jax.jit
+def _pusher_batch(ps, target_pos, target_rot, tcp_pos, src_pos, tgt_pos, task):
+    return jax.vmap(_pusher_one)(ps, target_pos, target_rot, tcp_pos, src_pos, tgt_pos, task)
+
+
+def pusher_action(env, env_state, pusher_state: PusherState):
+    """(actions (B, 7), new pusher state) for a batch (host function; the policy itself is jitted)."""
+    tcp_pos, _ = env.tcp(env_state)
+    src_pos, _ = env.source_pose(env_state)
+    info = env_state.info
+    return _pusher_batch(pusher_state, info["target_pos"], info["target_rot"], tcp_pos, src_pos,
+                         env.target_position(env_state), info["task_id"])

@@ -34,6 +34,7 @@ import numpy as np
 
 from anchorvla_jax.placement import committed_inputs
 from anchorvla_jax.sim import env as env_lib
+from anchorvla_jax.sim import scene
 
 # Contact rows kept per env to start with (the source touching two finger pads, the table and its target:
 # at most 8 + 8 + 4 + 8 for boxes); more grow the arrays.
@@ -210,6 +211,7 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
         self._reset_values_batch = committed_inputs(jax.jit(self._reset_values_batch_impl,
                                                             compiler_options=FAST_COMPILE))
         self._control_batch = committed_inputs(jax.jit(jax.vmap(self._control)))
+        self._after_settle = committed_inputs(jax.jit(self._after_settle_impl, compiler_options=FAST_COMPILE))
         self._update_batch = committed_inputs(jax.jit(self._update_batch_impl))
         # Its own jitted call, shared by reset and step: the renderer is the largest program and compiles once.
         self._images = committed_inputs(jax.jit(self._images_impl))
@@ -218,8 +220,11 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
     def _reset_values_batch_impl(self, rng, episode_ids, task_ids):
         """Each env's initial configuration, info and metrics (`BridgeEnv._reset_values`) and observed state."""
         rngs = jax.random.split(rng, episode_ids.shape[0])  # as MJX's reset: the same layouts from the same key
-        config, info, metrics = jax.vmap(self._reset_values)(rngs, episode_ids, task_ids)
-        return config, info, metrics, jax.vmap(self._bridge_state)(config[0])
+        return jax.vmap(self._reset_values)(rngs, episode_ids, task_ids)
+
+    def _after_settle_impl(self, info, qpos, xpos):
+        """The info (`BridgeEnv._settled`) and observed state of every env once its objects have settled."""
+        return jax.vmap(self._settled)(info, xpos), jax.vmap(self._bridge_state)(qpos)
 
     def _update_batch_impl(self, core, control, data, invalid):
         return jax.vmap(self._episode_update)(core, control, data, invalid)
@@ -321,9 +326,16 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
             d.mocap_quat[:] = mocap_quat[b]
             d.ctrl[:] = ctrl[b]
             mujoco.mj_forward(model, d)
+            self._physics_steps(d, scene.SETTLE_STEPS)  # the objects drop and settle (`BridgeEnv._reset_values`)
             return self._store(d, out, b, int(self._source_geom[task_ids[b]]))
 
         return out, self._run_envs(work, np.arange(len(task_ids)))
+
+    def _physics_steps(self, d: mujoco.MjData, nstep: int):
+        if self._clamped_damping is None:
+            mujoco.mj_step(self.mj_model, d, nstep=nstep)
+        else:
+            self._clamped_damping.step(d, nstep)
 
     def _simulate(self, old: HostData, ctrl, running, task_ids):
         """The next data of every env: `n_substeps` physics steps for the `running` ones, a copy of `old` for the
@@ -337,10 +349,7 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
             self._load(d, old, b)
             d.ctrl[:] = ctrl[b]
             d.warning[badqacc].number = 0
-            if self._clamped_damping is None:
-                mujoco.mj_step(self.mj_model, d, nstep=self.n_substeps)
-            else:
-                self._clamped_damping.step(d, self.n_substeps)
+            self._physics_steps(d, self.n_substeps)
             bad[b] = d.warning[badqacc].number > 0
             return self._store(d, out, b, int(self._source_geom[task_ids[b]]))
 
@@ -352,11 +361,12 @@ class MujocoBridgeEnv(env_lib.BridgeEnv):
     def reset(self, rng, episode_ids, task_ids) -> env_lib.EnvState:
         episode_ids = jnp.asarray(episode_ids, jnp.int32)
         task_ids = jnp.asarray(task_ids, jnp.int32)
-        config, info, metrics, observed = self._reset_values_batch(rng, episode_ids, task_ids)
+        config, info, metrics = self._reset_values_batch(rng, episode_ids, task_ids)
         qpos, mocap_pos, mocap_quat, ctrl = (np.asarray(x, np.float64) for x in config)
         tasks_host = np.asarray(task_ids)
         data, _ = self._with_room_for_contacts(lambda: self._forward_all(qpos, mocap_pos, mocap_quat, ctrl,
                                                                          tasks_host))
+        info, observed = self._after_settle(info, data.qpos, data.xpos)
         batch = len(tasks_host)
         state = env_lib.EnvState(data=data, obs={"state": observed}, reward=jnp.zeros(batch),
                                  done=jnp.zeros(batch, bool), metrics=metrics, info=info)

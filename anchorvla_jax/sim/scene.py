@@ -1,9 +1,9 @@
-"""MJCF for the WidowX Bridge scenes, written for MJX-JAX (primitive geoms, explicit contact pairs).
+"""The WidowX Bridge scenes as a `mujoco.MjSpec`, written for MJX-JAX (primitive geoms, few contact pairs).
 
-One model holds the robot, the table and the objects of all four tasks, so that one compiled step
+One model holds the robot, the table, the sink and the objects of all four tasks, so that one compiled step
 serves a batch that mixes tasks. Each environment uses the two objects of its own task; the objects of
-the other tasks are parked out of the camera's view (free source objects behind the robot on the
-table, mocap targets below the table).
+the other tasks are parked out of the camera's view (free bodies at rest on the table behind the robot;
+the mocap basket plane and the sink 2 m below the table).
 
 The world frame of the model is the robot base frame (`base_link`): SimplerEnv's world poses are
 converted with the per-scene base pose of REFERENCE 3.2 (flat table: base at (0.147, 0.028, 0.870),
@@ -11,7 +11,7 @@ yaw 180 deg; sink: base at (0.127, 0.06, 0.85), yaw 180 deg). The table surface 
 scenes because the robot stands on it.
 
 Geom groups (the renderer's segmentation relies on them): 0 static scenery, 1 robot links,
-2 task objects (sources and targets).
+2 task objects (sources and targets), 3 collision-only surfaces (the sink).
 """
 
 from __future__ import annotations
@@ -32,7 +32,13 @@ import numpy as np
 PHYSICS_TIMESTEP = 0.005
 CONTROL_DT = 0.2
 
-GROUP_SCENERY, GROUP_ROBOT, GROUP_OBJECT = 0, 1, 2
+GROUP_SCENERY, GROUP_ROBOT, GROUP_OBJECT, GROUP_COLLISION = 0, 1, 2, 3
+# Objects dropped and settled at reset, as SimplerEnv does (REFERENCE 3.4: it drops them from 0.5 m and settles
+# 1-2.5 s): each object starts DROP_HEIGHT above its resting height and the physics runs SETTLE_STEPS steps (0.5 s)
+# with the arm holding its initial pose before the first observation. The poses are yaw-only, so a short drop
+# settles as a long one does; the success rules read the settled poses.
+DROP_HEIGHT = 0.01
+SETTLE_STEPS = 100
 # Pyramidal cones: elliptic cones with impratio 10 (the Menagerie WidowX's choice) threw light
 # grasped objects away at these time steps.
 CONE, IMPRATIO = "pyramidal", 1
@@ -128,19 +134,73 @@ TARGET_PLANE = ObjectSpec("basket", (0.130, 0.080, 0.002), 1e5, (0.95, 0.8, 0.15
 
 SOURCE_OBJECTS = (SPOON, CARROT, GREEN_CUBE, EGGPLANT)  # indexed by task id
 TARGET_OBJECTS = (TOWEL, PLATE, YELLOW_CUBE, TARGET_PLANE)
-# Basket walls around the target plane (the yellow basket of the sink scene): height and thickness.
-BASKET_WALL_HEIGHT, BASKET_WALL_THICKNESS, BASKET_WALL_GAP = 0.045, 0.006, 0.012
+# Towel, plate and yellow cube are free bodies (dynamic, as in SimplerEnv); the eggplant's target plane is a
+# mocap body lying on the sink's basket floor (SimplerEnv's dummy plane weighs 2 kg on that floor and never moves),
+# drawn by nothing and colliding with nothing: the sink's basket floor carries the eggplant.
+FREE_TARGETS = (True, True, True, False)
 
-# Where unused objects wait: sources on the table behind the robot (out of the camera's view),
-# targets (mocap) 1 m below the table, where nothing can touch them.
+# Where unused objects wait: on the table behind the robot, out of the camera's view (free bodies at rest);
+# the basket's plane and the sink, mocap bodies, 2 m below the table.
 PARKED_SOURCE_XY = tuple((-1.0, -0.45 + 0.3 * i) for i in range(len(SOURCE_OBJECTS)))
-PARKED_TARGET_Z = -1.0
+PARKED_TARGET_XY = tuple((-1.5, -0.45 + 0.3 * i) for i in range(len(TARGET_OBJECTS)))
+PARKED_MOCAP_Z = -2.0
 
-# Contact friction per pair kind (SAPIEN averages the two materials: fingers 2.0, objects 0.5,
-# table 1.0).
+# ---------------------------------------------------------------------------------------------------
+# The sink (eggplant scene), from SimplerEnv's `sink__collision.obj` (82 convex parts, bbox 0.269 x 0.393 x 0.115
+# in its own frame; placed at world (-0.16, 0.13, 0.88), identity rotation, REFERENCE 3.2). Its top surface over
+# the task's region, read from the mesh's convex parts on a 1 cm grid (sink frame, heights above the sink origin):
+# the eggplant's basin floor at 0.040 (sink x -0.03..0.10, y -0.015..0.165), the ridge between basin and basket
+# (a wall at y -0.047..-0.031 up to 0.100, on a 0.062 shoulder), the basket's floor at 0.046..0.050 (y
+# -0.145..-0.056). Here three boxes in the sink frame (centre xyz, half extents), extended in x under the rim
+# (which is not modelled) so that nothing falls off their ends; their tops are the mesh's heights. The ridge is one
+# box of the wall's height over the shoulder's width (4.1 cm): a 1.6 cm wall let an eggplant squeezed against it by
+# the closed gripper pass through it within one 5 ms step.
+SINK_POSE = ((-0.16, 0.13, 0.88), 0.0)  # SimplerEnv world position, yaw
+
+
+def _sink_box(x_range, y_range, top):
+    (x0, x1), (y0, y1) = x_range, y_range
+    return ((x0 + x1) / 2, (y0 + y1) / 2, top / 2), ((x1 - x0) / 2, (y1 - y0) / 2, top / 2)
+
+
+SINK_BOXES = {
+    "sink_basin_floor": _sink_box((-0.045, 0.14), (-0.015, 0.175), 0.040),
+    "sink_ridge": _sink_box((-0.06, 0.14), (-0.056, -0.015), 0.100),
+    "sink_basket_floor": _sink_box((-0.045, 0.14), (-0.145, -0.056), 0.048),
+}
+def sink_origin_in_base() -> np.ndarray:
+    """The sink frame's origin in the robot base frame (the model's world frame)."""
+    (x, y, z), _ = SINK_POSE
+    (_, _, bz), _ = BASE_POSE_SINK
+    return np.concatenate([world_to_base_xy((x, y), "sink"), [z - bz]])
+
+
+def sink_yaw_in_base() -> float:
+    return SINK_POSE[1] - BASE_POSE_SINK[1]
+
+
+def sink_surface_z(name: str) -> float:
+    """Height of a sink box's top in the base frame."""
+    return float(sink_origin_in_base()[2] + 2 * SINK_BOXES[name][1][2])
+
+
+# Contact friction (MuJoCo takes the larger of two geoms' frictions; the finger pads' own settings win by their
+# priority). SAPIEN averages the two materials: fingers 2.0, objects 0.5, table 1.0.
 FRICTION_FINGER_OBJECT = 1.25
 FRICTION_OBJECT_TABLE = 0.75
 FRICTION_OBJECT_OBJECT = 0.5
+
+# What collides (MJX computes every candidate pair at every step, whether near or far, so each pair is chosen):
+#   table   x arm links below the shoulder, gripper body, finger pads, all objects;
+#   sink    x finger pads, eggplant (explicit pairs);
+#   pads    x every object but the towel (1 cm of cloth under the spoon), each source x its own target (pairs).
+# The links above the forearm cannot reach the table; the sink's rim and walls are not modelled (the arm passes
+# over them in every episode); no robot self-collision. Bits of contype / conaffinity (a pair collides when
+# (contype1 & conaffinity2) | (contype2 & conaffinity1)):
+COLLIDE_TABLE, COLLIDE_SINK, COLLIDE_LINK, COLLIDE_PAD, COLLIDE_OBJECT = 1, 2, 4, 8, 16
+TABLE_CONAFFINITY = COLLIDE_LINK | COLLIDE_PAD | COLLIDE_OBJECT
+COLLIDING_LINKS = ("upper_arm_vis", "upper_forearm_vis", "lower_forearm_vis", "wrist_vis", "gripper_vis")
+OBJECTS_WITHOUT_PAD_CONTACT = ("towel",)
 # Finger contacts are stiffer than MuJoCo's default impedance (0.9, 0.95): a light finger squeezing
 # with ~10 N otherwise sinks millimetres into the object and the grasp creeps.
 FINGER_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
@@ -176,10 +236,10 @@ _BOX, _CAPSULE, _PLANE = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSUL
 
 
 def _geom(body: mujoco.MjsBody, name: str, geom_type, size, group: int, rgba, *, pos=(0.0, 0.0, 0.0), fromto=None,
-          mass=None, contype: int = 0, conaffinity: int = 0) -> mujoco.MjsGeom:
+          mass=None, contype: int = 0, conaffinity: int = 0, friction: float = 1.0) -> mujoco.MjsGeom:
     """A geom of `body`; with `fromto` (capsules) the pose comes from the segment, else from `pos`."""
     geom = body.add_geom(name=name, type=geom_type, group=group, rgba=list(rgba), contype=contype,
-                         conaffinity=conaffinity)
+                         conaffinity=conaffinity, friction=[friction, 0.005, 0.0001])
     geom.size[:len(size)] = size
     if fromto is not None:
         geom.fromto = list(fromto)
@@ -191,8 +251,8 @@ def _geom(body: mujoco.MjsBody, name: str, geom_type, size, group: int, rgba, *,
 
 
 def _add_robot(world: mujoco.MjsBody) -> None:
-    """The arm as a kinematic chain of bodies; link visuals are capsules and boxes (group 1) that collide with
-    nothing, finger pads are the only robot geoms that collide (through the explicit pairs of `_add_contacts`)."""
+    """The arm as a kinematic chain of bodies: capsules and boxes (group 1) that carry the links' masses and collide
+    as COLLIDING_LINKS says, and the finger pads."""
     # Visual shapes per link in that link's frame, with the masses of REFERENCE 3.8 (the inertia is derived from
     # these shapes): (name, type, size, fromto or None, pos, colour).
     link_visuals = (
@@ -211,7 +271,7 @@ def _add_robot(world: mujoco.MjsBody) -> None:
                        range=list(JOINT_LIMITS[i]), armature=0.1)
         vis_name, geom_type, size, fromto, pos, rgba = link_visuals[i]
         _geom(body, vis_name, geom_type, size, GROUP_ROBOT, rgba, fromto=fromto, pos=pos or (0, 0, 0),
-              mass=LINK_MASSES[i])
+              mass=LINK_MASSES[i], contype=COLLIDE_LINK if vis_name in COLLIDING_LINKS else 0)
     # Gripper bar, fingers and TCP site, all in the gripper_link frame.
     fingers = body.add_body(name="fingers_link", pos=[FINGERS_LINK_OFFSET, 0, 0], gravcomp=1.0)
     _geom(fingers, "gripper_bar_vis", _BOX, (0.008, 0.045, 0.012), GROUP_ROBOT, ROBOT_DARK, mass=GRIPPER_BAR_MASS)
@@ -221,37 +281,39 @@ def _add_robot(world: mujoco.MjsBody) -> None:
         finger = fingers.add_body(name=f"{side}_finger_link", gravcomp=1.0)
         finger.add_joint(name=f"{side}_finger", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0],
                          range=list(FINGER_RANGE), armature=FINGER_ARMATURE)
-        _geom(finger, f"{side}_finger_pad", _BOX, FINGER_PAD_HALF, GROUP_ROBOT, FINGER_RGBA,
-              pos=(pad_x, sign * (-FINGER_INNER_INSET + FINGER_PAD_HALF[1]), 0), mass=FINGER_MASS)
+        pad = _geom(finger, f"{side}_finger_pad", _BOX, FINGER_PAD_HALF, GROUP_ROBOT, FINGER_RGBA,
+                    pos=(pad_x, sign * (-FINGER_INNER_INSET + FINGER_PAD_HALF[1]), 0), mass=FINGER_MASS,
+                    contype=COLLIDE_PAD, friction=FRICTION_FINGER_OBJECT)
+        # The pads' friction and stiffer impedance hold in every contact of theirs (priority over the other geom).
+        pad.priority = 1
+        pad.solimp, pad.solref = list(FINGER_SOLIMP), list(FINGER_SOLREF)
 
 
 def _add_objects(world: mujoco.MjsBody) -> None:
-    for i, spec in enumerate(SOURCE_OBJECTS):
+    """Sources and free targets as boxes on free joints (parked on the table); the basket's plane (mocap)."""
+    for i, spec in enumerate(SOURCE_OBJECTS + TARGET_OBJECTS):
         half = np.asarray(spec.size) / 2
-        x, y = PARKED_SOURCE_XY[i]
-        body = world.add_body(name=spec.name, pos=[x, y, half[2]])
-        body.add_freejoint(name=f"{spec.name}_joint")
-        _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba, mass=spec.mass)  # a solid box's inertia
-    # Targets are mocap bodies: fixed for the episode, placed per environment (a simplification:
-    # SimplerEnv's towel, plate and yellow cube are dynamic but are not meant to move).
-    for i, spec in enumerate(TARGET_OBJECTS):
-        half = np.asarray(spec.size) / 2
-        body = world.add_body(name=spec.name, mocap=True, pos=[-1.5 - 0.3 * i, 0, PARKED_TARGET_Z])
-        _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba)
-        if spec is TARGET_PLANE:
-            # Four walls around the plane: the yellow basket.
-            wx = half[0] + BASKET_WALL_GAP + BASKET_WALL_THICKNESS
-            wy = half[1] + BASKET_WALL_GAP + BASKET_WALL_THICKNESS
-            zc = BASKET_WALL_HEIGHT / 2 - half[2]
-            t, h = BASKET_WALL_THICKNESS, BASKET_WALL_HEIGHT / 2
-            walls = (
-                ("basket_wall_px", (wx, 0, zc), (t, wy + t, h)),
-                ("basket_wall_nx", (-wx, 0, zc), (t, wy + t, h)),
-                ("basket_wall_py", (0, wy, zc), (wx - t, t, h)),
-                ("basket_wall_ny", (0, -wy, zc), (wx - t, t, h)),
-            )
-            for name, pos, size in walls:
-                _geom(body, name, _BOX, size, GROUP_OBJECT, TARGET_PLANE.rgba, pos=pos)
+        is_source = i < len(SOURCE_OBJECTS)
+        free = is_source or FREE_TARGETS[i - len(SOURCE_OBJECTS)]
+        x, y = PARKED_SOURCE_XY[i] if is_source else PARKED_TARGET_XY[i - len(SOURCE_OBJECTS)]
+        if free:
+            body = world.add_body(name=spec.name, pos=[x, y, half[2]])
+            body.add_freejoint(name=f"{spec.name}_joint")
+            pad_contact = 0 if spec.name in OBJECTS_WITHOUT_PAD_CONTACT else COLLIDE_PAD
+            _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba, mass=spec.mass,  # a solid box's inertia
+                  contype=COLLIDE_OBJECT, conaffinity=pad_contact, friction=FRICTION_OBJECT_OBJECT)
+        else:
+            body = world.add_body(name=spec.name, mocap=True, pos=[x, y, PARKED_MOCAP_Z])
+            _geom(body, spec.name, _BOX, half, GROUP_OBJECT, spec.rgba)
+
+
+def _add_sink(world: mujoco.MjsBody) -> None:
+    """The sink's colliding surfaces (hidden group 3: SimplerEnv draws the sink from its photo) on a mocap body in
+    the sink frame, placed by the eggplant's envs and parked below the table by the others."""
+    body = world.add_body(name="sink", mocap=True, pos=[0.0, 0.0, PARKED_MOCAP_Z])
+    for name, (centre, half) in SINK_BOXES.items():
+        _geom(body, name, _BOX, half, GROUP_COLLISION, (0.8, 0.8, 0.8, 1.0), pos=centre, contype=COLLIDE_SINK,
+              conaffinity=COLLIDE_PAD, friction=FRICTION_OBJECT_TABLE)
 
 
 def _add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction: float, solimp=None, solref=None) -> None:
@@ -264,16 +326,13 @@ def _add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction: float, soli
 
 
 def _add_contacts(spec: mujoco.MjSpec) -> None:
-    """Only the pairs that matter collide (MJX's cost grows with every pair): fingers x sources,
-    sources x table, each source x its own target: 64 contact slots."""
-    for obj in SOURCE_OBJECTS:
-        for finger in FINGER_PAD_NAMES:
-            _add_pair(spec, finger, obj.name, FRICTION_FINGER_OBJECT, FINGER_SOLIMP, FINGER_SOLREF)
-        _add_pair(spec, "table", obj.name, FRICTION_OBJECT_TABLE)
-    for src, tgt in zip(SOURCE_OBJECTS, TARGET_OBJECTS):
-        _add_pair(spec, tgt.name, src.name, FRICTION_OBJECT_OBJECT)
-    # The basket walls are drawn but do not collide: 16 more contacts would cost ~20% of a step,
-    # and the eggplant is judged against the target plane only.
+    """The explicit pairs (the rest comes from contype / conaffinity, see COLLIDE_*): each source on its free target,
+    the eggplant on the sink's surfaces."""
+    for src, tgt, free in zip(SOURCE_OBJECTS, TARGET_OBJECTS, FREE_TARGETS):
+        if free:
+            _add_pair(spec, tgt.name, src.name, FRICTION_OBJECT_OBJECT)
+    for name in SINK_BOXES:
+        _add_pair(spec, name, EGGPLANT.name, FRICTION_OBJECT_TABLE)
 
 
 def _add_actuators(spec: mujoco.MjSpec) -> None:
@@ -317,11 +376,13 @@ def build_spec(timestep: float = PHYSICS_TIMESTEP, solver_iterations: int = 10,
                     diffuse=[0.8, 0.8, 0.8])
     world.add_light(name="fill", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=[0, 0, 2], dir=[-1, -0.5, -1],
                     diffuse=[0.3, 0.3, 0.3])
-    _geom(world, "table", _PLANE, (0, 0, 0.05), GROUP_SCENERY, (0.55, 0.42, 0.3, 1))
+    _geom(world, "table", _PLANE, (0, 0, 0.05), GROUP_SCENERY, (0.55, 0.42, 0.3, 1), contype=COLLIDE_TABLE,
+          conaffinity=TABLE_CONAFFINITY, friction=FRICTION_OBJECT_TABLE)
     _add_camera(world, "third_person", CAMERA_FLAT)
     _add_camera(world, "third_person_sink", CAMERA_SINK)
     _add_robot(world)
     _add_objects(world)
+    _add_sink(world)
     mimic = spec.add_equality(name="finger_mimic", type=mujoco.mjtEq.mjEQ_JOINT, name1="right_finger",
                               name2="left_finger", objtype=mujoco.mjtObj.mjOBJ_JOINT)
     mimic.data[:5] = [0, 1, 0, 0, 0]  # polycoef: right = left
@@ -347,8 +408,11 @@ class SceneIndex:
     source_qpos_adr: np.ndarray  # (4,) first qpos index of each source freejoint
     source_dof_adr: np.ndarray
     source_geom: np.ndarray  # (4,)
-    target_mocap: np.ndarray  # (4,) mocap id per task
+    target_body: np.ndarray  # (4,) body id per task
+    target_qpos_adr: np.ndarray  # (4,) first qpos index of each target's freejoint; -1: a mocap body
+    target_mocap: np.ndarray  # (4,) mocap id per task; -1: a free body
     target_geom: np.ndarray  # (4,)
+    sink_mocap: int
     table_geom: int
     left_pad_geoms: np.ndarray  # the colliders of each finger
     right_pad_geoms: np.ndarray
@@ -373,7 +437,11 @@ def scene_index(model: mujoco.MjModel) -> SceneIndex:
         source_qpos_adr=np.array([model.jnt_qposadr[j] for j in src_joints]),
         source_dof_adr=np.array([model.jnt_dofadr[j] for j in src_joints]),
         source_geom=np.array([gid(s.name) for s in SOURCE_OBJECTS]),
+        target_body=np.array([bid(t.name) for t in TARGET_OBJECTS]),
+        target_qpos_adr=np.array([model.jnt_qposadr[jid(f"{t.name}_joint")] if free else -1
+                                  for t, free in zip(TARGET_OBJECTS, FREE_TARGETS)]),
         target_mocap=np.array([model.body_mocapid[bid(t.name)] for t in TARGET_OBJECTS]),
+        sink_mocap=int(model.body_mocapid[bid("sink")]),
         target_geom=np.array([gid(t.name) for t in TARGET_OBJECTS]),
         table_geom=gid("table"),
         left_pad_geoms=np.array([gid("left_finger_pad")]),

@@ -52,6 +52,12 @@ REQUIRES_ONLY_TARGET_CONTACT = np.array([False, True, True, False])
 
 SOURCE_HALF = np.array([np.asarray(s.size) / 2 for s in scene.SOURCE_OBJECTS])  # (4, 3)
 TARGET_HALF = np.array([np.asarray(t.size) / 2 for t in scene.TARGET_OBJECTS])
+# The surface each task's source starts on: the table (z = 0 in the base frame) or the sink's basin floor; and its
+# target's: the table or the sink's basket floor. The centre heights of objects resting there follow.
+SOURCE_SURFACE_Z = np.array([0.0, 0.0, 0.0, scene.sink_surface_z("sink_basin_floor")])
+TARGET_SURFACE_Z = np.array([0.0, 0.0, 0.0, scene.sink_surface_z("sink_basket_floor")])
+SOURCE_REST_Z = SOURCE_SURFACE_Z + SOURCE_HALF[:, 2]
+TARGET_REST_Z = TARGET_SURFACE_Z + TARGET_HALF[:, 2]
 XY_RADIUS = np.linalg.norm(TARGET_HALF[:, :2], axis=1) + XY_SLACK
 
 

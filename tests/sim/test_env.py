@@ -44,8 +44,8 @@ def test_hand_placed_failures(physics_env):
         (tgt[1, 0] + radius[1] + 0.004, tgt[1, 1], half_src[1, 2], 0.0),
         # Green cube on the table beside the yellow one, touching it.
         (tgt[2, 0] + 0.0305, tgt[2, 1], half_src[2, 2], 0.0),
-        # Eggplant on the table outside the basket.
-        (tgt[3, 0], tgt[3, 1] - 0.12, half_src[3, 2], 0.0),
+        # Eggplant on the sink's basin floor, on the far side of the ridge from the basket.
+        (tgt[3, 0], tgt[3, 1] - 0.12, tasks.SOURCE_REST_Z[3], 0.0),
     ]
     state = _settle(env, place_sources(env, state, poses))
     assert np.asarray(state.metrics["success"]).tolist() == [True, False, False, False]

@@ -31,10 +31,14 @@ def _pose_scene(mj_model, task: int, waist_offset: float = 0.0) -> mujoco.MjData
     layouts = tasks.canonical_layouts()
     adr = int(index.source_qpos_adr[task])
     yaw = float(layouts["source_yaw"][task, 0])
-    data.qpos[adr:adr + 7] = [*layouts["source_xy"][task, 0], tasks.SOURCE_HALF[task, 2], np.cos(yaw / 2), 0, 0,
+    data.qpos[adr:adr + 7] = [*layouts["source_xy"][task, 0], tasks.SOURCE_REST_Z[task], np.cos(yaw / 2), 0, 0,
                               np.sin(yaw / 2)]
-    mocap = int(index.target_mocap[task])
-    data.mocap_pos[mocap] = [*layouts["target_xy"][task, 0], tasks.TARGET_HALF[task, 2]]
+    target = [*layouts["target_xy"][task, 0], tasks.TARGET_REST_Z[task]]
+    if index.target_qpos_adr[task] >= 0:  # a free target
+        adr = int(index.target_qpos_adr[task])
+        data.qpos[adr:adr + 7] = [*target, 1, 0, 0, 0]
+    else:
+        data.mocap_pos[int(index.target_mocap[task])] = target
     mujoco.mj_forward(mj_model, data)
     return data
 
