@@ -3,6 +3,11 @@ physics backends.
 
     PYTHONPATH=. python benchmarks/expert_canonical.py [--backends mujoco] [--min-rate 0.9]
     PYTHONPATH=. python benchmarks/expert_canonical.py --backends mujoco,mjx --min-agreement 0.95 --out expert96.json
+    PYTHONPATH=. python benchmarks/expert_canonical.py --backends mujoco --baselines
+
+`--baselines` also runs two policies that never grasp on the same episodes and backends, the push-only policy
+(`expert.pusher_action`) and the random policy (`evaluation.baselines.RandomPolicy`, seed 0), and prints their
+success per task (issue 17's acceptance: 0 of 24 on every task; reported, not enforced).
 
 Prints the success, grasp and retry rates per task and backend and exits 1 when any task's success is below
 `--min-rate` (the simulation issue's acceptance: 90%) or, with two backends, when the share of episodes whose final
@@ -45,6 +50,32 @@ def run_backend(backend: str, episode_ids: np.ndarray, task_ids: np.ndarray) -> 
     return {"tasks": rows, "wall_s": wall, "success": [bool(s) for s in m["success"]]}
 
 
+def run_baseline(backend: str, policy: str, episode_ids: np.ndarray, task_ids: np.ndarray) -> dict:
+    from anchorvla_jax.evaluation import baselines  # deferred: only --baselines drives the evaluation's policy
+
+    t0 = time.perf_counter()
+    env = env_lib.BridgeEnv(env_lib.BridgeEnvConfig(render=False, backend=backend))
+    state = env.reset(jax.random.PRNGKey(0), episode_ids, task_ids)
+    if policy == "push":
+        memory = expert.init_pusher(len(task_ids))
+    else:
+        random_policy = baselines.RandomPolicy()
+        memory = random_policy.initial_memory(task_ids, jax.random.split(jax.random.PRNGKey(0), len(task_ids)))
+    step = env.step if not env.jittable else jax.jit(env.step)
+    for _ in range(env.trace_length):
+        if policy == "push":
+            actions, memory = expert.pusher_action(env, state, memory)
+        else:
+            actions, memory = random_policy.act({"env_state": state}, memory)
+            actions = actions[:, 0]
+        state = step(state, actions)
+    m = jax.device_get(state.metrics)
+    rows = {tasks.TASK_NAMES[t]: {"successes": int(m["success"][task_ids == t].sum()),
+                                  "ever_success": int(m["ever_success"][task_ids == t].sum()),
+                                  "episodes": int((task_ids == t).sum())} for t in range(tasks.NUM_TASKS)}
+    return {"tasks": rows, "wall_s": time.perf_counter() - t0}
+
+
 def main() -> int:
     parser = ArgumentParser()
     parser.add_argument("--backends", default="auto",
@@ -53,6 +84,8 @@ def main() -> int:
     parser.add_argument("--min-rate", type=float, default=0.9)
     parser.add_argument("--min-agreement", type=float, default=0.95)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--baselines", action="store_true",
+                        help="also run the push-only and the random policy (never grasping) on the same episodes")
     args = parser.parse_args()
     backends = [env_lib.resolve_backend(b.strip()) for b in args.backends.split(",") if b.strip()]
     episode_ids = np.tile(np.arange(tasks.NUM_CANONICAL_EPISODES), tasks.NUM_TASKS)
@@ -73,6 +106,14 @@ def main() -> int:
         summary.update(agreement=agreement, differing_episodes=differ)
         print(f"per-episode success agrees in {agreement:.1%} of episodes; differing (task, episode): {differ}")
         ok &= agreement >= args.min_agreement
+    if args.baselines:
+        for backend in backends:
+            for policy in ("push", "random"):
+                result = run_baseline(backend, policy, episode_ids, task_ids)
+                summary.setdefault("baselines", {}).setdefault(backend, {})[policy] = result
+                print(f"{policy} policy on {backend}: final-step successes / ever successes of 24 per task: "
+                      + ", ".join(f"{name} {r['successes']}/{r['ever_success']}" for name, r in result["tasks"].items())
+                      + f" ({result['wall_s']:.1f} s)", flush=True)
     print(f"device {summary['device']}")
     if args.out:
         with open(args.out, "w") as f:

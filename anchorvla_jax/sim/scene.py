@@ -194,9 +194,9 @@ FRICTION_OBJECT_OBJECT = 0.5
 #   table   x arm links below the shoulder, gripper body, finger pads, all objects;
 #   sink    x finger pads, eggplant (explicit pairs);
 #   pads    x every object but the towel (1 cm of cloth under the spoon), each source x its own target (pairs).
-# The links above the forearm cannot reach the table; the sink's rim and walls are not modelled (the arm passes
-# over them in every episode); no robot self-collision. Bits of contype / conaffinity (a pair collides when
-# (contype1 & conaffinity2) | (contype2 & conaffinity1)):
+# The shoulder link cannot reach the table; the sink's rim and walls are not modelled (the arm passes over them in
+# every episode); no robot self-collision. MJX-JAX: 144 contact slots (64 before issue 17). Bits of contype /
+# conaffinity (a pair collides when (contype1 & conaffinity2) | (contype2 & conaffinity1)):
 COLLIDE_TABLE, COLLIDE_SINK, COLLIDE_LINK, COLLIDE_PAD, COLLIDE_OBJECT = 1, 2, 4, 8, 16
 TABLE_CONAFFINITY = COLLIDE_LINK | COLLIDE_PAD | COLLIDE_OBJECT
 COLLIDING_LINKS = ("upper_arm_vis", "upper_forearm_vis", "lower_forearm_vis", "wrist_vis", "gripper_vis")

@@ -1,7 +1,7 @@
 """The scripted expert on one canonical episode of each task (one batched, physics-only rollout).
 
 The >= 90% figure over all 24 canonical episodes per task is `benchmarks/expert_canonical.py`
-(25 minutes on two CPU cores: too long for the suite)."""
+(about 15 s on the C engine on two CPU cores; docs/benchmarks.md)."""
 
 import numpy as np
 import pytest
@@ -32,7 +32,7 @@ def test_gripper_closes_and_holds_each_object_while_the_arm_moves(canonical_expe
     held_and_moved = []
     for b in mine:
         source, tcp = records["source"][:, b], records["tcp"][:, b]
-        rest_z = tasks.SOURCE_HALF[task, 2]
+        rest_z = tasks.SOURCE_REST_Z[task]
         held = (source[:, 2] > rest_z + 0.04) & (np.linalg.norm(source - tcp, axis=1) < 0.03)
         travel = 0.0
         if held.any():
