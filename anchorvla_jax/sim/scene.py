@@ -151,10 +151,10 @@ PARKED_MOCAP_Z = -2.0
 # the task's region, read from the mesh's convex parts on a 1 cm grid (sink frame, heights above the sink origin):
 # the eggplant's basin floor at 0.040 (sink x -0.03..0.10, y -0.015..0.165), the ridge between basin and basket
 # (a wall at y -0.047..-0.031 up to 0.100, on a 0.062 shoulder), the basket's floor at 0.046..0.050 (y
-# -0.145..-0.056). Here three boxes in the sink frame (centre xyz, half extents), extended in x under the rim
-# (which is not modelled) so that nothing falls off their ends; their tops are the mesh's heights. The ridge is one
-# box of the wall's height over the shoulder's width (4.1 cm): a 1.6 cm wall let an eggplant squeezed against it by
-# the closed gripper pass through it within one 5 ms step.
+# -0.145..-0.056) and the wall beyond it. Here four boxes in the sink frame (centre xyz, half extents), extended
+# in x under the rim (not modelled) so that nothing falls off their ends; their tops are the mesh's heights. The
+# ridge is one box of the wall's height over the shoulder's width (4.1 cm): a 1.6 cm wall let an eggplant squeezed
+# against it by the closed gripper pass through it within one 5 ms step.
 SINK_POSE = ((-0.16, 0.13, 0.88), 0.0)  # SimplerEnv world position, yaw
 
 
@@ -167,6 +167,9 @@ SINK_BOXES = {
     "sink_basin_floor": _sink_box((-0.045, 0.14), (-0.015, 0.175), 0.040),
     "sink_ridge": _sink_box((-0.06, 0.14), (-0.056, -0.015), 0.100),
     "sink_basket_floor": _sink_box((-0.045, 0.14), (-0.145, -0.056), 0.048),
+    # the basket's far side, rising to the sink's rim (0.060 at y -0.15, 0.097 from y -0.16): an eggplant released
+    # off-centre stays in the basket instead of falling off the floor's edge
+    "sink_basket_wall": _sink_box((-0.06, 0.14), (-0.185, -0.145), 0.097),
 }
 def sink_origin_in_base() -> np.ndarray:
     """The sink frame's origin in the robot base frame (the model's world frame)."""
@@ -194,9 +197,10 @@ FRICTION_OBJECT_OBJECT = 0.5
 #   table   x arm links below the shoulder, gripper body, finger pads, all objects;
 #   sink    x finger pads, eggplant (explicit pairs);
 #   pads    x every object but the towel (1 cm of cloth under the spoon), each source x its own target (pairs).
-# The shoulder link cannot reach the table; the sink's rim and walls are not modelled (the arm passes over them in
-# every episode); no robot self-collision. MJX-JAX: 144 contact slots (64 before issue 17). Bits of contype /
-# conaffinity (a pair collides when (contype1 & conaffinity2) | (contype2 & conaffinity1)):
+# The shoulder link cannot reach the table; the sink's rim and walls (but the basket's far wall) are not modelled
+# (the arm passes over them in every episode); no robot self-collision. MJX-JAX: 156 contact slots (64 before
+# issue 17). Bits of contype / conaffinity (a pair collides when (contype1 & conaffinity2) | (contype2 &
+# conaffinity1)):
 COLLIDE_TABLE, COLLIDE_SINK, COLLIDE_LINK, COLLIDE_PAD, COLLIDE_OBJECT = 1, 2, 4, 8, 16
 TABLE_CONAFFINITY = COLLIDE_LINK | COLLIDE_PAD | COLLIDE_OBJECT
 COLLIDING_LINKS = ("upper_arm_vis", "upper_forearm_vis", "lower_forearm_vis", "wrist_vis", "gripper_vis")

@@ -85,6 +85,7 @@
       <geom name="sink_basin_floor" size="0.0925 0.095 0.02" pos="0.0475 0.08 0.02" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
       <geom name="sink_ridge" size="0.1 0.0205 0.05" pos="0.04 -0.0355 0.05" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
       <geom name="sink_basket_floor" size="0.0925 0.0445 0.024" pos="0.0475 -0.1005 0.024" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
+      <geom name="sink_basket_wall" size="0.1 0.02 0.0485" pos="0.04 -0.165 0.0485" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
     </body>
   </worldbody>
 
@@ -95,6 +96,7 @@
     <pair geom1="eggplant" geom2="sink_basin_floor" friction="0.75 0.75"/>
     <pair geom1="eggplant" geom2="sink_ridge" friction="0.75 0.75"/>
     <pair geom1="eggplant" geom2="sink_basket_floor" friction="0.75 0.75"/>
+    <pair geom1="eggplant" geom2="sink_basket_wall" friction="0.75 0.75"/>
   </contact>
 
   <equality>
