@@ -153,8 +153,9 @@ PARKED_MOCAP_Z = -2.0
 # (a wall at y -0.047..-0.031 up to 0.100, on a 0.062 shoulder), the basket's floor at 0.046..0.050 (y
 # -0.145..-0.056) and the wall beyond it. Here four boxes in the sink frame (centre xyz, half extents), extended
 # in x under the rim (not modelled) so that nothing falls off their ends; their tops are the mesh's heights. The
-# ridge is one box of the wall's height over the shoulder's width (4.1 cm): a 1.6 cm wall let an eggplant squeezed
-# against it by the closed gripper pass through it within one 5 ms step.
+# ridge is one box of the wall's height, its basket-side face where the mesh's wall has it, thickened over the
+# basin-side shoulder (3.2 cm in all): a 1.6 cm wall let an eggplant squeezed against it by the closed gripper pass
+# through it within one 5 ms step; the 1.4 cm shoulder on the basket side is left to the basket floor.
 SINK_POSE = ((-0.16, 0.13, 0.88), 0.0)  # SimplerEnv world position, yaw
 
 
@@ -165,8 +166,8 @@ def _sink_box(x_range, y_range, top):
 
 SINK_BOXES = {
     "sink_basin_floor": _sink_box((-0.045, 0.14), (-0.015, 0.175), 0.040),
-    "sink_ridge": _sink_box((-0.06, 0.14), (-0.056, -0.015), 0.100),
-    "sink_basket_floor": _sink_box((-0.045, 0.14), (-0.145, -0.056), 0.048),
+    "sink_ridge": _sink_box((-0.06, 0.14), (-0.047, -0.015), 0.100),
+    "sink_basket_floor": _sink_box((-0.045, 0.14), (-0.145, -0.047), 0.048),
     # the basket's far side, rising to the sink's rim (0.060 at y -0.15, 0.097 from y -0.16): an eggplant released
     # off-centre stays in the basket instead of falling off the floor's edge
     "sink_basket_wall": _sink_box((-0.06, 0.14), (-0.185, -0.145), 0.097),

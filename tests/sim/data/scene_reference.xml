@@ -83,8 +83,8 @@
     </body>
     <body name="sink" pos="0 0 -2" mocap="true">
       <geom name="sink_basin_floor" size="0.0925 0.095 0.02" pos="0.0475 0.08 0.02" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
-      <geom name="sink_ridge" size="0.1 0.0205 0.05" pos="0.04 -0.0355 0.05" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
-      <geom name="sink_basket_floor" size="0.0925 0.0445 0.024" pos="0.0475 -0.1005 0.024" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
+      <geom name="sink_ridge" size="0.1 0.016 0.05" pos="0.04 -0.031 0.05" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
+      <geom name="sink_basket_floor" size="0.0925 0.049 0.024" pos="0.0475 -0.096 0.024" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
       <geom name="sink_basket_wall" size="0.1 0.02 0.0485" pos="0.04 -0.165 0.0485" type="box" contype="2" conaffinity="8" group="3" friction="0.75" rgba="0.8 0.8 0.8 1"/>
     </body>
   </worldbody>
