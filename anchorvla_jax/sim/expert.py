@@ -37,6 +37,12 @@ CLOSE_STEPS, RELEASE_STEPS = 3, 4
 # Opening in small finger steps lets the contacts relax: snapping the fingers open releases the
 # contact penetration at once and can throw a light object off its target.
 RELEASE_FINGER_STEP = 0.003
+# After the release the gripper opens fully where it is for this many steps before it lifts straight up: opening and
+# lifting at once dragged a released spoon (on its free towel) off the towel on MJX.
+RETREAT_PAUSE = 2
+# The eggplant is lowered into the basket at this speed (m per step): lowered at the full speed, one held off-centre
+# slipped in the grasp (MJX) or caught the basket's far wall (the C engine). The other tasks' 60 steps leave no time.
+LOWER_SPEED = 0.015
 REACHED_TOLERANCE = 0.008
 PHASE_TIMEOUT = 12
 LOST_DISTANCE = 0.06  # object this far from the TCP while carrying: it was dropped
@@ -119,7 +125,7 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
         [jnp.append(grasp_xy, grasp_z + HOVER_HEIGHT), jnp.append(grasp_xy, grasp_z), target_pos,
          jnp.append(target_pos[:2], carry_z), jnp.append(carry_xy, carry_z),
          jnp.append(target_pos[:2], place_z), target_pos],
-        jnp.append(target_pos[:2], carry_z + 0.03),
+        jnp.where(steps < RETREAT_PAUSE, target_pos, jnp.append(target_pos[:2], carry_z + 0.03)),
     )
     close = (phase >= CLOSE) & (phase <= LOWER)
     reached = jnp.linalg.norm(tcp_pos - goal) < REACHED_TOLERANCE
@@ -144,7 +150,8 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
 
     k_pos, k_rot, k_next = jax.random.split(es.rng, 3)
     delta = goal - target_pos
-    delta = delta * jnp.minimum(1.0, MAX_TRANSLATION_PER_STEP / (jnp.linalg.norm(delta) + 1e-9))
+    speed = jnp.where((phase == LOWER) & (task == tasks.EGGPLANT), LOWER_SPEED, MAX_TRANSLATION_PER_STEP)
+    delta = delta * jnp.minimum(1.0, speed / (jnp.linalg.norm(delta) + 1e-9))
     moving = (phase != CLOSE) & (phase != RELEASE)
     delta = delta + moving * noise_scale * 0.004 * jax.random.normal(k_pos, (3,))
     rot = rot_err * jnp.minimum(1.0, MAX_ROTATION_PER_STEP / (jnp.linalg.norm(rot_err) + 1e-9))
