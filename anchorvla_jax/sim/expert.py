@@ -33,6 +33,7 @@ CARRY_HEIGHT = 0.11  # TCP height above the source's starting surface while carr
 RIDGE_CLEARANCE = 0.045
 MIN_GRASP_TCP_Z = 0.016  # above the surface: the pads reach 12 mm below the TCP; keep them clear of it
 PLACE_CLEARANCE = 0.012  # object bottom above the target's top when released
+EGGPLANT_PLACE_CLEARANCE = 0.03  # the eggplant's, above the basket floor: less lowering inside the basket
 CLOSE_STEPS, RELEASE_STEPS = 3, 4
 # Opening in small finger steps lets the contacts relax: snapping the fingers open releases the
 # contact penetration at once and can throw a light object off its target.
@@ -117,7 +118,8 @@ def _expert_one(es, target_pos, target_rot, tcp_pos, src_pos, src_rot, tgt_pos, 
     grasp_yaw = jnp.where(phase == APPROACH, yaw_candidate, es.grasp_yaw)
     goal_rot = _rz(grasp_yaw) @ ROT_DOWN
     carry_xy = tcp_pos[:2] + (tgt_pos[:2] - src_pos[:2])  # move the held object over the target
-    place_z = tgt_top + src_half_z + PLACE_CLEARANCE + es.hold_offset_z
+    clearance = jnp.where(task == tasks.EGGPLANT, EGGPLANT_PLACE_CLEARANCE, PLACE_CLEARANCE)
+    place_z = tgt_top + src_half_z + clearance + es.hold_offset_z
 
     goal = jnp.select(
         [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == LIFT, phase == CARRY,
